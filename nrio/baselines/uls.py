@@ -1,0 +1,82 @@
+"""Classical baselines on least squares: ULS (the paper's) and ULS-calib (bias-corrected)."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from nrio.data.sequence import Sequence
+from nrio.data.trajectory import Trajectory, hold_last_valid
+from nrio.lsq.bias import PairBias
+from nrio.lsq.uls import solve_poses
+
+
+class ULS:
+    """Per-frame least squares from the ranges of each step (no temporal model).
+
+    Frames the solver flags (too few ranges, degenerate geometry) are marked invalid and carry
+    the last valid pose forward.
+    """
+
+    needs_training = False
+
+    def __init__(
+        self,
+        name: str = "uls",
+        residual: str = "squared",
+        robust: str | None = None,
+        robust_scale: float = 0.1,
+        max_dop: float = 100.0,
+        dtype: str = "float64",
+    ):
+        self.name = name
+        self.solver_kw = dict(
+            residual=residual, robust=robust, robust_scale=robust_scale, max_dop=max_dop,
+            dtype=getattr(torch, dtype),
+        )
+
+    def fit(self, train: list[Sequence]) -> ULS:
+        return self
+
+    def ranges_of(self, seq: Sequence) -> np.ndarray:
+        return seq.ranges
+
+    def estimate(self, seq: Sequence) -> Trajectory:
+        res = solve_poses(
+            torch.from_numpy(self.ranges_of(seq)),
+            torch.from_numpy(seq.mask),
+            torch.from_numpy(seq.anchors_w),
+            torch.from_numpy(seq.tags_b),
+            planar=seq.meta.planar,
+            height=seq.meta.height,
+            **self.solver_kw,
+        )
+        valid = res.valid.numpy()
+        poses = hold_last_valid(res.poses.double().numpy(), valid)
+        info = {
+            "status": res.status.numpy(),
+            "num_ranges": res.num_ranges.numpy(),
+            "dop": res.dop.double().numpy(),
+        }
+        return Trajectory(seq.t, poses, valid, info)
+
+
+class ULSCalib(ULS):
+    """ULS after subtracting a constant per tag-anchor pair bias fitted on the training split."""
+
+    needs_training = True
+
+    def __init__(self, name: str = "uls_calib", bias_estimator: str = "median", **kw):
+        super().__init__(name=name, **kw)
+        self.bias = PairBias(bias_estimator)
+        self.fitted = False
+
+    def fit(self, train: list[Sequence]) -> ULSCalib:
+        self.bias.fit(train)
+        self.fitted = True
+        return self
+
+    def ranges_of(self, seq: Sequence) -> np.ndarray:
+        if not self.fitted:
+            raise RuntimeError(f"{self.name}: call fit() on the training sequences first")
+        return self.bias.correct(seq)
