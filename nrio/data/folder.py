@@ -211,7 +211,9 @@ def _parse_sequence(seq_dir: Path, name: str) -> Sequence:
             raise DataFormatError(
                 p, f"quaternion norm {norm[i]:.6f} is not 1 (within 1e-3)", line=i + 2, column="qw"
             )
-        gt[:, 3:] /= norm[:, None]
+        # Renormalise only rows that need it, so that written data reads back bit-exact.
+        fix = np.abs(norm - 1.0) > 1e-12
+        gt[fix, 3:] /= norm[fix, None]
         kw["gt"] = gt
     meta = _read_meta(seq_dir)
     return Sequence(name, anchor_ids, anchors, tag_ids, tags, t, ranges, mask, meta=meta, **kw)

@@ -373,6 +373,7 @@ def solve_poses(
     d, wm, st = ranges, w_mask, state.take(idx)
     cost = cost_of(st, d, wm)
     lam = torch.full((T,), 1e-3, dtype=dtype)
+    nu = torch.full((T,), 2.0, dtype=dtype)
     eye = torch.eye(P, dtype=dtype)
     it = 0
     for it in range(1, max_iters + 1):
@@ -386,9 +387,14 @@ def solve_poses(
         cost2 = cost_of(cand, d, wm)
         better = torch.isfinite(cost2) & (cost2 < cost)
         rel = (cost - cost2) / cost.clamp_min(1e-30)
+        # Nielsen's damping update from the gain ratio (actual / predicted cost decrease).
+        predicted = -(2 * (g * dx).sum(-1) + (dx * (H @ dx[..., None])[..., 0]).sum(-1))
+        rho = (cost - cost2) / predicted.clamp_min(1e-300)
         st = st.step(dx, better)
         cost = torch.where(better, cost2, cost)
-        lam = torch.where(better, lam / 3, lam * 4).clamp(1e-9, 1e9)
+        shrink = torch.clamp(1 - (2 * rho - 1) ** 3, min=1 / 3)
+        lam = torch.where(better, lam * shrink, lam * nu).clamp(1e-12, 1e9)
+        nu = torch.where(better, torch.full_like(nu, 2.0), nu * 2)
         # Converged: the proposed step is negligible, or an accepted step barely lowered the cost.
         done = (dx.abs().amax(-1) < step_tol) | (better & (rel < tol)) | (lam >= 1e9)
         if it == max_iters:
@@ -402,7 +408,7 @@ def solve_poses(
             if not bool(keep.any()):
                 break
             idx, d, wm, st = idx[keep], d[keep], wm[keep], st.take(keep)
-            cost, lam = cost[keep], lam[keep]
+            cost, lam, nu = cost[keep], lam[keep], nu[keep]
     dop = _dop(state, tags_b, anchors, w_mask)
     status = torch.full((T,), STATUS_OK, dtype=torch.int8)
     status[~(dop <= max_dop)] = STATUS_DEGENERATE

@@ -1,0 +1,55 @@
+"""Tiny synthetic sequences with exact geometry, for tests, examples and smoke runs."""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from nrio.data.sequence import Meta, Sequence
+from nrio.geometry.poses import tag_positions_w, yaw_to_quat
+
+ANCHORS_BOX = np.array(
+    [[-4, -3, 0.2], [4, -3, 2.5], [4, 3, 0.3], [-4, 3, 2.4], [0, -3.5, 1.2], [0, 3.5, 1.8]],
+    dtype=float,
+)
+TAGS = np.array([[0.2, 0.0, 0.0], [-0.1, 0.2, 0.05], [-0.1, -0.2, 0.1]])
+
+
+def make_sequence(
+    T: int = 50,
+    planar: bool = False,
+    noise: float = 0.0,
+    seed: int = 0,
+    anchors: np.ndarray | None = None,
+    tags: np.ndarray | None = None,
+    height: float = 1.0,
+    with_imu: bool = False,
+    name: str = "synthetic",
+) -> Sequence:
+    """A circle-ish trajectory inside the anchors with exact (or Gaussian-noisy) ranges."""
+    rng = np.random.default_rng(seed)
+    anchors = ANCHORS_BOX if anchors is None else anchors
+    tags = TAGS if tags is None else tags
+    t = np.arange(T) * 0.1
+    x, y = 1.5 * np.cos(0.3 * t), 1.0 * np.sin(0.3 * t)
+    yaw = 0.3 * t + 0.5
+    if planar:
+        z = np.full(T, height)
+        q = yaw_to_quat(yaw)
+    else:
+        z = height + 0.3 * np.sin(0.5 * t)
+        q = Rotation.from_euler("zyx", np.stack([yaw, 0.1 * np.sin(t), 0.05 * np.cos(t)], 1)).as_quat()
+    gt = np.concatenate([np.stack([x, y, z], 1), q], axis=1)
+    qw = tag_positions_w(gt, tags)
+    ranges = np.linalg.norm(qw[:, :, None] - anchors[None, None], axis=-1)
+    ranges = ranges + noise * rng.standard_normal(ranges.shape)
+    mask = np.ones(ranges.shape, dtype=bool)
+    kw = {}
+    if with_imu:
+        kw["imu_t"] = np.arange(T * 20) * 0.005
+        kw["imu"] = rng.standard_normal((T * 20, 6))
+    return Sequence(
+        name, [f"a{j}" for j in range(len(anchors))], anchors, [f"t{i}" for i in range(len(tags))],
+        tags, t, ranges, mask, gt_t=t, gt=gt,
+        meta=Meta(planar=planar, height=height if planar else None), **kw,
+    )

@@ -1,0 +1,178 @@
+"""ULS: exact recovery, agreement with scipy, masking, flags and options."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+from scipy.spatial.transform import Rotation
+
+from nrio.baselines.uls import ULS, ULSCalib
+from nrio.data.synthetic import make_sequence
+from nrio.geometry.poses import quat_to_yaw, tag_positions_w
+from nrio.lsq.reference import solve_frame_scipy
+from nrio.lsq.uls import STATUS_DEGENERATE, STATUS_OK, STATUS_TOO_FEW, solve_poses
+
+
+def _solve(seq, **kw):
+    return solve_poses(
+        torch.from_numpy(seq.ranges), torch.from_numpy(seq.mask), torch.from_numpy(seq.anchors_w),
+        torch.from_numpy(seq.tags_b), planar=seq.meta.planar, height=seq.meta.height, **kw,
+    )
+
+
+def _rot_err_deg(q1, q2):
+    return np.degrees((Rotation.from_quat(q1).inv() * Rotation.from_quat(q2)).magnitude())
+
+
+@pytest.mark.parametrize("planar", [False, True])
+@pytest.mark.parametrize("residual", ["squared", "range"])
+def test_exact_ranges_recover_pose(planar, residual):
+    seq = make_sequence(T=40, planar=planar)
+    res = _solve(seq, residual=residual)
+    assert (res.status == STATUS_OK).all()
+    np.testing.assert_allclose(res.poses[:, :3].numpy(), seq.gt[:, :3], atol=1e-6)
+    assert _rot_err_deg(res.poses[:, 3:].numpy(), seq.gt[:, 3:]).max() < 1e-4
+
+
+@pytest.mark.parametrize("planar", [False, True])
+@pytest.mark.parametrize("residual,robust,scale", [("squared", None, 0.1), ("range", None, 0.1), ("range", "huber", 0.05), ("squared", "cauchy", 0.5)])
+def test_matches_scipy_least_squares(planar, residual, robust, scale):
+    seq = make_sequence(T=25, planar=planar, noise=0.05, seed=3)
+    mask = seq.mask.copy()
+    rng = np.random.default_rng(1)
+    mask &= rng.random(mask.shape) > 0.2  # random missing measurements
+    # a few gross outliers, where the robust losses matter
+    ranges = seq.ranges + (rng.random(mask.shape) < 0.05) * 1.5
+    seq = dataclasses.replace(seq, mask=mask, ranges=ranges)
+    res = _solve(
+        seq, residual=residual, robust=robust, robust_scale=scale, init=torch.from_numpy(seq.gt),
+        tol=1e-14, step_tol=1e-10, max_iters=200,
+    )
+    agree = 0
+    for k in range(len(seq)):
+        gt = seq.gt[k]
+        if planar:
+            x0 = np.array([gt[0], gt[1], quat_to_yaw(gt[3:])])
+        else:
+            x0 = np.concatenate([gt[:3], Rotation.from_quat(gt[3:]).as_rotvec()])
+        ref = solve_frame_scipy(
+            seq.ranges[k], seq.mask[k], seq.anchors_w, seq.tags_b, x0, planar=planar,
+            height=seq.meta.height, residual=residual, robust=robust, robust_scale=scale,
+        )
+        ours = res.poses[k].numpy()
+        c_ours, c_ref = (_cost(seq, k, p, residual, robust, scale) for p in (ours, ref))
+        # Where both reach the same minimum, the same pose. With outliers either solver may stop
+        # in another local minimum; for the convex losses scipy's is then never the lower one.
+        if robust != "cauchy":
+            assert c_ours <= c_ref * (1 + 1e-7) + 1e-12
+        if abs(c_ours - c_ref) <= 1e-6 * c_ref:
+            np.testing.assert_allclose(ours[:3], ref[:3], atol=2e-4)
+            assert _rot_err_deg(ours[None, 3:], ref[None, 3:])[0] < 0.05
+            agree += 1
+    assert agree >= 0.8 * len(seq)
+
+
+def _cost(seq, k, pose, residual, robust, scale):
+    q = tag_positions_w(pose[None], seq.tags_b)[0]
+    d = np.linalg.norm(q[:, None] - seq.anchors_w[None], axis=-1)
+    r = (d - seq.ranges[k] if residual == "range" else d**2 - seq.ranges[k] ** 2)[seq.mask[k]]
+    if robust is None:
+        return float((r**2).sum())
+    a = np.abs(r) / scale
+    rho = np.where(a <= 1, r**2, scale**2 * (2 * a - 1)) if robust == "huber" else scale**2 * np.log1p(a**2)
+    return float(rho.sum())
+
+
+def test_linear_init_alone_converges_from_far():
+    """No initial guess at all: the closed-form start must land in the right basin."""
+    seq = make_sequence(T=30, planar=False, noise=0.02, seed=5)
+    res = _solve(seq, residual="range")
+    err = np.linalg.norm(res.poses[:, :3].numpy() - seq.gt[:, :3], axis=1)
+    assert err.max() < 0.1
+
+
+def test_too_few_ranges_are_flagged_and_finite():
+    seq = make_sequence(T=10, planar=False)
+    mask = seq.mask.copy()
+    mask[2] = False  # no range at all
+    mask[3, :, 2:] = False  # 6 ranges for 6 unknowns: solvable
+    mask[4] = False
+    mask[4, 0, :4] = True  # 4 ranges < 6 unknowns
+    seq = dataclasses.replace(seq, mask=mask)
+    res = _solve(seq)
+    assert res.status[2] == STATUS_TOO_FEW and res.status[4] == STATUS_TOO_FEW
+    assert res.num_ranges[3] == 6
+    assert torch.isfinite(res.poses).all()
+    assert (res.status[[0, 1, 5, 6]] == STATUS_OK).all()
+
+
+def test_colinear_anchors_are_degenerate():
+    anchors = np.array([[x, 0.0, 1.0] for x in (-3.0, -1.0, 1.0, 3.0)])
+    seq = make_sequence(T=5, planar=False, anchors=anchors)
+    res = _solve(seq, residual="range")
+    assert (res.status == STATUS_DEGENERATE).all()
+    assert torch.isfinite(res.poses).all()
+
+
+def test_planar_two_anchors_far_from_each_other_is_solvable_but_dop_reported():
+    anchors = np.array([[-4.0, 0.0, 1.0], [4.0, 0.5, 1.0]])
+    seq = make_sequence(T=5, planar=True, anchors=anchors)
+    res = _solve(seq, residual="range")
+    assert torch.isfinite(res.dop).any() or (res.status == STATUS_DEGENERATE).all()
+    assert torch.isfinite(res.poses).all()
+
+
+def test_float32_matches_float64():
+    seq = make_sequence(T=30, planar=True, noise=0.05)
+    a = _solve(seq, residual="range").poses
+    b = _solve(seq, residual="range", dtype=torch.float32).poses.double()
+    assert (a[:, :2] - b[:, :2]).abs().max() < 1e-4
+
+
+@pytest.mark.parametrize("kw", [{"residual": "cubic"}, {"robust": "tukey"}])
+def test_unknown_options_raise(kw):
+    with pytest.raises(ValueError, match="unknown"):
+        _solve(make_sequence(T=3), **kw)
+
+
+def test_planar_needs_height():
+    seq = make_sequence(T=3, planar=True)
+    with pytest.raises(ValueError, match="height"):
+        solve_poses(torch.from_numpy(seq.ranges), torch.from_numpy(seq.mask), torch.from_numpy(seq.anchors_w), torch.from_numpy(seq.tags_b), planar=True)
+
+
+def test_uls_method_holds_last_valid_pose():
+    seq = make_sequence(T=10, planar=True)
+    mask = seq.mask.copy()
+    mask[4:6] = False
+    seq = dataclasses.replace(seq, mask=mask)
+    traj = ULS(residual="range").estimate(seq)
+    assert not traj.valid[4] and not traj.valid[5] and traj.valid[6]
+    np.testing.assert_array_equal(traj.poses[4], traj.poses[3])
+    np.testing.assert_array_equal(traj.poses[5], traj.poses[3])
+
+
+def test_uls_calib_removes_constant_pair_biases():
+    rng = np.random.default_rng(0)
+    train = make_sequence(T=200, planar=True, noise=0.01, seed=1)
+    test = make_sequence(T=100, planar=True, noise=0.01, seed=2)
+    bias = rng.uniform(0.05, 0.3, size=train.ranges.shape[1:])
+    train = dataclasses.replace(train, ranges=train.ranges + bias)
+    test = dataclasses.replace(test, ranges=test.ranges + bias)
+    calib = ULSCalib(residual="range").fit([train])
+    np.testing.assert_allclose(calib.bias.table(test), bias, atol=0.01)
+    err_raw = np.linalg.norm(ULS(residual="range").estimate(test).poses[:, :2] - test.gt[:, :2], axis=1)
+    err_cal = np.linalg.norm(calib.estimate(test).poses[:, :2] - test.gt[:, :2], axis=1)
+    assert np.sqrt((err_cal**2).mean()) < 0.3 * np.sqrt((err_raw**2).mean())
+
+
+def test_uls_calib_requires_fit_and_ground_truth():
+    seq = make_sequence(T=5, planar=True)
+    with pytest.raises(RuntimeError, match="fit"):
+        ULSCalib().estimate(seq)
+    no_gt = dataclasses.replace(seq, gt=None, gt_t=None)
+    with pytest.raises(ValueError, match="ground truth"):
+        ULSCalib().fit([no_gt])
