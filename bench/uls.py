@@ -45,8 +45,14 @@ def bench_scipy(seq, residual: str, n: int) -> tuple[float, np.ndarray]:
     t0 = time.perf_counter()
     for k in range(n):
         p = solve_frame_scipy(
-            seq.ranges[k], seq.mask[k], seq.anchors_w, seq.tags_b, x, planar=True,
-            height=seq.meta.height, residual=residual,
+            seq.ranges[k],
+            seq.mask[k],
+            seq.anchors_w,
+            seq.tags_b,
+            x,
+            planar=True,
+            height=seq.meta.height,
+            residual=residual,
         )
         x = np.array([p[0], p[1], quat_to_yaw(p[3:])])
         out.append(p)
@@ -54,7 +60,9 @@ def bench_scipy(seq, residual: str, n: int) -> tuple[float, np.ndarray]:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--scipy-frames", type=int, default=2000)
     ap.add_argument("--repeats", type=int, default=5)
@@ -71,16 +79,23 @@ def main() -> None:
             diff = np.abs(poses[:n, :2] - sp_poses[:, :2]).max()
             rmse = np.sqrt((np.linalg.norm(poses[:, :2] - gt[:, :2], axis=1) ** 2).mean())
             rows.append((residual, str(dtype).split(".")[1], fps, sp_fps, fps / sp_fps, diff, rmse))
-            print(f"{residual:8s} {rows[-1][1]:8s} torch {fps:10,.0f} frames/s  scipy {sp_fps:7,.0f} frames/s  "
-                  f"ratio {fps / sp_fps:6.1f}x  max |torch-scipy| {diff:.2e} m  xy RMSE {rmse:.4f} m")
+            print(
+                f"{residual:8s} {rows[-1][1]:8s} torch {fps:10,.0f} frames/s  "
+                f"scipy {sp_fps:7,.0f} frames/s  ratio {fps / sp_fps:6.1f}x  "
+                f"max |torch-scipy| {diff:.2e} m  xy RMSE {rmse:.4f} m"
+            )
     body = [
-        f"`python bench/uls.py --threads {args.threads}` on the indoor mid track ({len(seq)} frames, "
-        f"3 tags x 8 anchors, planar). Machine: {machine()}.",
+        f"`python bench/uls.py --threads {args.threads}` on the indoor mid track "
+        f"({len(seq)} frames, 3 tags x 8 anchors, planar). Machine: {machine()}.",
         "",
-        "| residual | dtype | torch batched [frames/s] | scipy per frame [frames/s] | ratio | max abs diff [m] | xy RMSE [m] |",
+        "| residual | dtype | torch batched [frames/s] | scipy per frame [frames/s] | ratio "
+        "| max abs diff [m] | xy RMSE [m] |",
         "|---|---|---:|---:|---:|---:|---:|",
     ]
-    body += [f"| {r} | {d} | {f:,.0f} | {s:,.0f} | {x:.1f}x | {e:.1e} | {m:.4f} |" for r, d, f, s, x, e, m in rows]
+    body += [
+        f"| {r} | {d} | {f:,.0f} | {s:,.0f} | {x:.1f}x | {e:.1e} | {m:.4f} |"
+        for r, d, f, s, x, e, m in rows
+    ]
     print(f"written to {update_section('ULS throughput', chr(10).join(body))}")
 
 

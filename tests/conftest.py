@@ -7,6 +7,7 @@ import pytest
 from nrio.data.sequence import Sequence
 from nrio.data.synthetic import make_sequence
 
+
 @pytest.fixture
 def seq6() -> Sequence:
     return make_sequence(planar=False)

@@ -31,7 +31,10 @@ class ULS:
     ):
         self.name = name
         self.solver_kw = dict(
-            residual=residual, robust=robust, robust_scale=robust_scale, max_dop=max_dop,
+            residual=residual,
+            robust=robust,
+            robust_scale=robust_scale,
+            max_dop=max_dop,
             dtype=getattr(torch, dtype),
         )
 

@@ -242,16 +242,29 @@ def _cache_load(path: Path, name: str) -> Sequence | None:
     meta = Meta.from_dict(yaml.safe_load(str(d.pop("meta"))))
     kw = {k: d[k] for k in ("imu_t", "imu", "gt_t", "gt") if k in d}
     return Sequence(
-        name, d["anchor_ids"].tolist(), d["anchors_w"], d["tag_ids"].tolist(), d["tags_b"],
-        d["t"], d["ranges"], d["mask"], meta=meta, **kw,
+        name,
+        d["anchor_ids"].tolist(),
+        d["anchors_w"],
+        d["tag_ids"].tolist(),
+        d["tags_b"],
+        d["t"],
+        d["ranges"],
+        d["mask"],
+        meta=meta,
+        **kw,
     )
 
 
 def _cache_save(path: Path, seq: Sequence) -> None:
     arrays = dict(
-        anchor_ids=np.array(seq.anchor_ids), anchors_w=seq.anchors_w,
-        tag_ids=np.array(seq.tag_ids), tags_b=seq.tags_b, t=seq.t, ranges=seq.ranges,
-        mask=seq.mask, meta=np.array(yaml.safe_dump(seq.meta.to_dict())),
+        anchor_ids=np.array(seq.anchor_ids),
+        anchors_w=seq.anchors_w,
+        tag_ids=np.array(seq.tag_ids),
+        tags_b=seq.tags_b,
+        t=seq.t,
+        ranges=seq.ranges,
+        mask=seq.mask,
+        meta=np.array(yaml.safe_dump(seq.meta.to_dict())),
     )
     for k in ("imu_t", "imu", "gt_t", "gt"):
         if getattr(seq, k) is not None:

@@ -168,7 +168,9 @@ class Sequence:
     def fraction_slice(self, start: float, stop: float, name: str | None = None) -> Sequence:
         """The part of the sequence between two fractions of its steps, e.g. (0.85, 1.0)."""
         if not (0.0 <= start < stop <= 1.0):
-            raise ValueError(f"fraction slice must satisfy 0 <= start < stop <= 1, got {start}:{stop}")
+            raise ValueError(
+                f"fraction slice must satisfy 0 <= start < stop <= 1, got {start}:{stop}"
+            )
         n = self.num_steps
         return self.time_slice(int(round(start * n)), int(round(stop * n)), name=name)
 

@@ -38,7 +38,9 @@ def make_sequence(
         q = yaw_to_quat(yaw)
     else:
         z = height + 0.3 * np.sin(0.5 * t)
-        q = Rotation.from_euler("zyx", np.stack([yaw, 0.1 * np.sin(t), 0.05 * np.cos(t)], 1)).as_quat()
+        q = Rotation.from_euler(
+            "zyx", np.stack([yaw, 0.1 * np.sin(t), 0.05 * np.cos(t)], 1)
+        ).as_quat()
     gt = np.concatenate([np.stack([x, y, z], 1), q], axis=1)
     qw = tag_positions_w(gt, tags)
     ranges = np.linalg.norm(qw[:, :, None] - anchors[None, None], axis=-1)
@@ -49,7 +51,16 @@ def make_sequence(
         kw["imu_t"] = np.arange(T * 20) * 0.005
         kw["imu"] = rng.standard_normal((T * 20, 6))
     return Sequence(
-        name, [f"a{j}" for j in range(len(anchors))], anchors, [f"t{i}" for i in range(len(tags))],
-        tags, t, ranges, mask, gt_t=t, gt=gt,
-        meta=Meta(planar=planar, height=height if planar else None), **kw,
+        name,
+        [f"a{j}" for j in range(len(anchors))],
+        anchors,
+        [f"t{i}" for i in range(len(tags))],
+        tags,
+        t,
+        ranges,
+        mask,
+        gt_t=t,
+        gt=gt,
+        meta=Meta(planar=planar, height=height if planar else None),
+        **kw,
     )

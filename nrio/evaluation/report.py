@@ -27,7 +27,11 @@ def print_table(metrics: dict[str, float], methods: list[str], splits: list[str]
         for s in splits:
             prefix = f"{m}/{s}/"
             seqs = sorted(
-                {k[len(prefix):].rsplit("/", 1)[0] for k in metrics if k.startswith(prefix) and k[len(prefix):].count("/") == 1}
+                {
+                    k[len(prefix) :].rsplit("/", 1)[0]
+                    for k in metrics
+                    if k.startswith(prefix) and k[len(prefix) :].count("/") == 1
+                }
             )
             for seq in ["(all)", *seqs]:
                 base = prefix if seq == "(all)" else f"{prefix}{seq}/"

@@ -37,7 +37,9 @@ class PairBias:
                     e = err[:, i, j]
                     errors.setdefault((tag, anchor), []).append(e[np.isfinite(e)])
         reduce = np.median if self.estimator == "median" else np.mean
-        self.bias = {k: float(reduce(np.concatenate(v))) for k, v in errors.items() if sum(map(len, v))}
+        self.bias = {
+            k: float(reduce(np.concatenate(v))) for k, v in errors.items() if sum(map(len, v))
+        }
         if not self.bias:
             raise ValueError("no valid ranges in the training sequences to fit biases on")
         return self
@@ -55,7 +57,8 @@ class PairBias:
         if unseen:
             warnings.warn(
                 f"sequence {seq.name!r}: no fitted bias for {len(unseen)} tag-anchor pair(s) "
-                f"(e.g. {unseen[0]}); using 0 for them", stacklevel=2,
+                f"(e.g. {unseen[0]}); using 0 for them",
+                stacklevel=2,
             )
         return out
 

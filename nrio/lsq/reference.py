@@ -49,8 +49,14 @@ def solve_frame_scipy(
 
     loss = {None: "linear", "huber": "huber", "cauchy": "cauchy"}[robust]
     sol = least_squares(
-        fun, x0, loss=loss, f_scale=robust_scale, method="trf" if robust else "lm",
-        xtol=1e-12, ftol=1e-12, gtol=1e-12,
+        fun,
+        x0,
+        loss=loss,
+        f_scale=robust_scale,
+        method="trf" if robust else "lm",
+        xtol=1e-12,
+        ftol=1e-12,
+        gtol=1e-12,
     )
     x = sol.x
     if planar:

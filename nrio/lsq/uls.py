@@ -26,7 +26,6 @@ from torch import Tensor
 
 from nrio.geometry.frames import principal_frame
 
-_DEBUG = False
 STATUS_OK = 0
 STATUS_TOO_FEW = 1  # fewer valid ranges than unknowns
 STATUS_DEGENERATE = 2  # geometry leaves the pose unobservable (dilution of precision too high)
@@ -71,15 +70,17 @@ class _Pose6:
     def __init__(self, p: Tensor, R: Tensor):
         self.p, self.R = p, R
 
-    def tags(self, tags_b: Tensor) -> tuple[Tensor, Tensor]:
-        """Tag positions q [T,M,3] in W and their Jacobian dq/dx [T,M,3,6]."""
-        Rt = torch.einsum("tij,mj->tmi", self.R, tags_b)  # [T,M,3]
-        q = Rt + self.p[:, None]
-        T, M = q.shape[:2]
-        J = q.new_zeros(T, M, 3, 6)
-        J[..., :3] = torch.eye(3, dtype=q.dtype, device=q.device)
+    def tags_soa(self, tags_b: Tensor) -> tuple[Tensor, Tensor]:
+        """Tag positions q [3,T,M] in W and their Jacobian dq/dx [3,6,T,M], components first."""
+        R = self.R.permute(1, 2, 0)[..., None]  # [3,3,T,1]
+        t = tags_b.T[:, None, :]  # [3,1,M]
+        q = (R * t[None]).sum(1) + self.p.T[..., None]  # [3,T,M]
+        T, M = q.shape[1:]
+        J = q.new_zeros(3, 6, T, M)
+        for i in range(3):
+            J[i, i] = 1.0
         # d(R exp(w) t)/dw = -R [t]x
-        J[..., 3:] = -torch.einsum("tij,mjk->tmik", self.R, _skew(tags_b))
+        J[:, 3:] = -(R[:, :, None] * _skew(tags_b).permute(1, 2, 0)[None, :, :, None, :]).sum(1)
         return q, J
 
     def step(self, dx: Tensor, accept: Tensor) -> _Pose6:
@@ -108,20 +109,20 @@ class _PosePlanar:
     def __init__(self, xyyaw: Tensor, height: float):
         self.x, self.height = xyyaw, height
 
-    def tags(self, tags_b: Tensor) -> tuple[Tensor, Tensor]:
+    def tags_soa(self, tags_b: Tensor) -> tuple[Tensor, Tensor]:
+        """Tag positions q [3,T,M] in W and their Jacobian dq/dx [3,3,T,M], components first."""
         c, s = torch.cos(self.x[:, 2:3]), torch.sin(self.x[:, 2:3])  # [T,1]
         tx, ty, tz = tags_b[:, 0], tags_b[:, 1], tags_b[:, 2]  # [M]
         qx = c * tx - s * ty + self.x[:, :1]
         qy = s * tx + c * ty + self.x[:, 1:2]
         qz = (tz + self.height).expand_as(qx)
-        q = torch.stack([qx, qy, qz], dim=-1)  # [T,M,3]
         T, M = qx.shape
-        J = q.new_zeros(T, M, 3, 3)
-        J[..., 0, 0] = 1.0
-        J[..., 1, 1] = 1.0
-        J[..., 0, 2] = -s * tx - c * ty
-        J[..., 1, 2] = c * tx - s * ty
-        return q, J
+        J = qx.new_zeros(3, 3, T, M)
+        J[0, 0] = 1.0
+        J[1, 1] = 1.0
+        J[0, 2] = -s * tx - c * ty
+        J[1, 2] = c * tx - s * ty
+        return torch.stack([qx, qy, qz]), J
 
     def step(self, dx: Tensor, accept: Tensor) -> _PosePlanar:
         return _PosePlanar(torch.where(accept[:, None], self.x + dx, self.x), self.height)
@@ -151,35 +152,149 @@ def _skew(v: Tensor) -> Tensor:
 
 
 # ---------------------------------------------------------------------------- residuals
-def _residuals(q, anchors, d, residual, with_jacobian=True):
-    """Residuals r [T,M,A] and their derivatives dr/dq [T,M,A,3] w.r.t. the tag positions."""
-    diff = q[:, :, None, :] - anchors[None, None]  # [T,M,A,3]
-    # Explicit sums: torch.linalg.norm and einsum are several times slower on these shapes.
-    dx, dy, dz = diff.unbind(-1)
-    dist2 = dx * dx + dy * dy + dz * dz  # [T,M,A]
+def _residuals(q: Tensor, anchors: Tensor, d: Tensor, residual: str, with_jacobian: bool = True):
+    """Residuals r [T,M,A] and dr/dq [3,T,M,A] for tag positions q [3,T,M] (components first)."""
+    diff = q[..., None] - anchors.T[:, None, None, :]  # [3,T,M,A]
+    dist2 = diff[0] * diff[0] + diff[1] * diff[1] + diff[2] * diff[2]
     if residual == "squared":
-        r = dist2 - d * d
-        return r, (2.0 * diff if with_jacobian else None)
+        return dist2 - d * d, (2.0 * diff if with_jacobian else None)
     dist = dist2.sqrt().clamp_min(1e-9)
-    return dist - d, (diff / dist[..., None] if with_jacobian else None)
+    return dist - d, (diff / dist if with_jacobian else None)
 
 
-def _normal_equations(Jq: Tensor, dr_dq: Tensor, r: Tensor, w: Tensor) -> tuple[Tensor, Tensor]:
-    """H = J^T W J and g = J^T W r for J = dr/dq . dq/dx, without forming J.
+def _tag_blocks(dr_dq: Tensor, r: Tensor, w: Tensor) -> tuple[Tensor, Tensor]:
+    """Per-tag sums over anchors: G = sum w dr/dq dr/dq^T [3,3,T,M], gq = sum w r dr/dq [3,T,M]."""
+    Dw = dr_dq * w
+    G = torch.stack([torch.stack([(Dw[i] * dr_dq[j]).sum(-1) for j in range(3)]) for i in range(3)])
+    return G, (Dw * r).sum(-1)
 
-    dq/dx (Jq [T,M,3,P]) depends on the tag only, so the anchors are reduced first into
-    per-tag 3x3 blocks: H = sum_m Jq_m^T (sum_a w dr/dq dr/dq^T) Jq_m.
+
+def _assemble_soa(Jq: Tensor, G: Tensor, gq: Tensor) -> tuple[Tensor, Tensor]:
+    """H = J^T W J [T,P,P] and g = J^T W r [T,P] from Jq = dq/dx [3,P,T,M] and per-tag blocks.
+
+    Explicit loops over the (at most 6) parameters: each op then runs on contiguous [T, M]
+    arrays, about 3x faster than broadcasting over small leading dimensions.
     """
-    T, M, A, _ = dr_dq.shape
-    Dw = dr_dq * w[..., None]
-    G = torch.bmm(Dw.reshape(T * M, A, 3).transpose(1, 2), dr_dq.reshape(T * M, A, 3))
-    G = G.reshape(T, M, 3, 3)
-    gq = (Dw * r[..., None]).sum(2)  # [T,M,3]
-    P = Jq.shape[-1]
-    JqT = Jq.reshape(T, M * 3, P).transpose(1, 2)  # [T,P,3M]
-    H = torch.bmm(JqT, torch.matmul(G, Jq).reshape(T, M * 3, P))
-    g = torch.bmm(JqT, gq.reshape(T, M * 3, 1))[..., 0]
+    P = Jq.shape[1]
+    # dq/dx depends on the tag only, so the anchors were reduced first (`_tag_blocks`):
+    # H = sum_m Jq_m^T G_m Jq_m and g = sum_m Jq_m^T gq_m, without ever forming dr/dx.
+    GJ = [
+        [G[i, 0] * Jq[0, c] + G[i, 1] * Jq[1, c] + G[i, 2] * Jq[2, c] for c in range(P)]
+        for i in range(3)
+    ]
+    H = Jq.new_empty(Jq.shape[2], P, P)
+    for a in range(P):
+        for b in range(a, P):
+            h = (Jq[0, a] * GJ[0][b] + Jq[1, a] * GJ[1][b] + Jq[2, a] * GJ[2][b]).sum(-1)
+            H[:, a, b] = h
+            H[:, b, a] = h
+    g = torch.stack(
+        [(Jq[0, a] * gq[0] + Jq[1, a] * gq[1] + Jq[2, a] * gq[2]).sum(-1) for a in range(P)], -1
+    )
     return H, g
+
+
+class _DirectProblem:
+    """Residuals evaluated anchor by anchor: any residual, any robust loss."""
+
+    def __init__(self, anchors, d, wm, tags_b, residual, robust, robust_scale):
+        self.anchors, self.d, self.wm, self.tags_b = anchors, d, wm, tags_b
+        self.residual, self.robust, self.scale = residual, robust, robust_scale
+
+    def cost(self, st) -> Tensor:
+        q, _ = st.tags_soa(self.tags_b)
+        r, _ = _residuals(q, self.anchors, self.d, self.residual, with_jacobian=False)
+        return (_robust_weights(r, self.robust, self.scale)[1] * self.wm).flatten(1).sum(-1)
+
+    def normal_equations(self, st) -> tuple[Tensor, Tensor]:
+        q, Jq = st.tags_soa(self.tags_b)
+        r, dr_dq = _residuals(q, self.anchors, self.d, self.residual)
+        w = _robust_weights(r, self.robust, self.scale)[0] * self.wm
+        return _assemble_soa(Jq, *_tag_blocks(dr_dq, r, w))
+
+    def take(self, keep: Tensor) -> _DirectProblem:
+        return _DirectProblem(
+            self.anchors,
+            self.d[keep],
+            self.wm[keep],
+            self.tags_b,
+            self.residual,
+            self.robust,
+            self.scale,
+        )
+
+
+class _MomentProblem:
+    """The squared residual without robust loss, through per-tag anchor moments.
+
+    With q' = q - c and a' = a - c (c: the tag's initial position, to keep the numbers small),
+    r_a = |q'|^2 - 2 q'.a' + k_a with k_a = |a'|^2 - d_a^2, so every sum over anchors of the
+    cost, the gradient and the Gauss-Newton blocks is a polynomial in q' whose coefficients are
+    weighted moments of a' and k. They are computed once; each iteration then costs O(T*M)
+    instead of O(T*M*A). Tensors are stored components-first ([3, T, M], [3, 3, T, M]) because
+    elementwise torch ops on trailing dimensions of size 3 are several times slower.
+    """
+
+    def __init__(self, anchors, d, wm, tags_b, center):
+        self.tags_b, self.center = tags_b, center  # [3,T,M]
+        a = anchors.T[:, None, None, :] - self.center[..., None]  # [3,T,M,A]
+        k = (a * a).sum(0) - d * d  # [T,M,A]
+        w = wm
+        wk = w * k
+        wa = w * a  # [3,T,M,A]
+        self.S0 = w.sum(-1)  # [T,M]
+        self.S1 = wa.sum(-1)  # [3,T,M]
+        self.S2 = torch.stack(
+            [torch.stack([(wa[i] * a[j]).sum(-1) for j in range(3)]) for i in range(3)]
+        )
+        self.K0 = wk.sum(-1)
+        self.K1 = (wa * k).sum(-1)
+        self.K2 = (wk * k).sum(-1)
+
+    def _local(self, st):
+        q, Jq = st.tags_soa(self.tags_b)
+        return q - self.center, Jq  # [3,T,M], [3,P,T,M]
+
+    def cost(self, st) -> Tensor:
+        q, _ = self._local(st)
+        S1, S2, K1 = self.S1, self.S2, self.K1
+        s = q[0] * q[0] + q[1] * q[1] + q[2] * q[2]
+        S1q = S1[0] * q[0] + S1[1] * q[1] + S1[2] * q[2]
+        K1q = K1[0] * q[0] + K1[1] * q[1] + K1[2] * q[2]
+        qS2q = (
+            S2[0, 0] * q[0] * q[0]
+            + S2[1, 1] * q[1] * q[1]
+            + S2[2, 2] * q[2] * q[2]
+            + 2 * (S2[0, 1] * q[0] * q[1] + S2[0, 2] * q[0] * q[2] + S2[1, 2] * q[1] * q[2])
+        )
+        c = self.S0 * s * s + 4 * qS2q + self.K2 - 4 * s * S1q + 2 * s * self.K0 - 4 * K1q
+        return c.sum(-1)
+
+    def normal_equations(self, st) -> tuple[Tensor, Tensor]:
+        q, Jq = self._local(st)
+        S0, S1, S2 = self.S0, self.S1, self.S2
+        s = q[0] * q[0] + q[1] * q[1] + q[2] * q[2]  # [T,M]
+        S1q = S1[0] * q[0] + S1[1] * q[1] + S1[2] * q[2]
+        sum_r = S0 * s - 2 * S1q + self.K0  # sum_a w r_a
+        G = q.new_empty(3, 3, *s.shape)
+        gq = q.new_empty(3, *s.shape)
+        for i in range(3):
+            S2q_i = S2[i, 0] * q[0] + S2[i, 1] * q[1] + S2[i, 2] * q[2]
+            # sum_a w r_a dr_a/dq with dr/dq = 2 (q - a)
+            gq[i] = 2 * (q[i] * sum_r - (s * S1[i] - 2 * S2q_i + self.K1[i]))
+            for j in range(i, 3):
+                G[i, j] = 4 * (S0 * q[i] * q[j] - q[i] * S1[j] - S1[i] * q[j] + S2[i, j])
+                G[j, i] = G[i, j]
+        return _assemble_soa(Jq, G, gq)
+
+    def take(self, keep: Tensor) -> _MomentProblem:
+        new = object.__new__(_MomentProblem)
+        new.tags_b = self.tags_b
+        new.S0, new.K0, new.K2 = self.S0[keep], self.K0[keep], self.K2[keep]
+        for name in ("center", "S1", "K1"):
+            setattr(new, name, getattr(self, name)[:, keep])
+        new.S2 = self.S2[:, :, keep]
+        return new
 
 
 def _robust_weights(r: Tensor, robust: str | None, scale: float) -> tuple[Tensor, Tensor]:
@@ -215,8 +330,10 @@ def _linear_tag_positions(ranges, mask, anchors, tags_z=None):
         b = ranges**2 - (anchors**2).sum(-1)
         need = 4
     n = rows.shape[1]
-    AtA = torch.einsum("tma,ai,aj->tmij", w, rows, rows)
-    Atb = torch.einsum("tma,ai,tma->tmi", w, rows, b)
+    # (A^T W A) per tag and frame as one matmul over the anchors: [T*M, A] @ [A, n*n]
+    AtA = w.reshape(-1, w.shape[-1]) @ (rows[:, :, None] * rows[:, None, :]).reshape(len(rows), -1)
+    AtA = AtA.reshape(*w.shape[:2], n, n)
+    Atb = (w * b) @ rows  # [T,M,n]
     # A small ridge keeps rank-deficient systems (e.g. coplanar anchors along z) solvable.
     scale = AtA.diagonal(dim1=-2, dim2=-1).mean(-1).clamp_min(1.0)[..., None, None]
     sol = torch.linalg.solve(AtA + 1e-9 * scale * torch.eye(n, dtype=AtA.dtype), Atb)
@@ -293,7 +410,11 @@ def _initial_state(ranges, mask, anchors, tags_b, planar, height, init, side):
     R = torch.where((n_tags >= 3)[:, None, None], R, eye)
     # With fewer than 3 tags the rotation is unknown: keep identity, put the body on the tags.
     q_mean = (w[..., None] * q).sum(1) / n_tags.clamp_min(1)[:, None]
-    p_few = q_mean - torch.einsum("tij,mj->ti", R, (w[..., None] * tags_b).sum(1)) / n_tags.clamp_min(1)[:, None]
+    p_few = (
+        q_mean
+        - torch.einsum("tij,mj->ti", R, (w[..., None] * tags_b).sum(1))
+        / n_tags.clamp_min(1)[:, None]
+    )
     p = torch.where((n_tags >= 3)[:, None], p, p_few)
     p = torch.where((n_tags > 0)[:, None], p, centroid.expand(T, 3))
     if init is not None:
@@ -323,6 +444,7 @@ def solve_poses(
     max_dop: float = 100.0,
     side: float = -1.0,
     dtype: torch.dtype = torch.float64,
+    moments: bool = True,
 ) -> LSResult:
     """Solve the body pose of every frame from its ranges.
 
@@ -343,6 +465,8 @@ def solve_poses(
         side: for coplanar anchors (6-DoF), the side of their plane on which the linear
             initialisation puts the tags: -1 below (the normal points up in W), +1 above.
             Ranges alone cannot tell the two mirror solutions apart.
+        moments: for the squared residual without robust loss, iterate on per-tag anchor
+            moments (exact, several times faster); False evaluates anchor by anchor.
         dtype: compute precision; float32 is about twice as fast and still sub-millimetre
             on ranges of tens of metres.
     """
@@ -363,28 +487,26 @@ def solve_poses(
     w_mask = mask.to(dtype)
     n_ranges = mask.flatten(1).sum(-1)
 
-    def cost_of(st, d, wm):
-        r, _ = _residuals(st.tags(tags_b)[0], anchors, d, residual, with_jacobian=False)
-        return (_robust_weights(r, robust, robust_scale)[1] * wm).flatten(1).sum(-1)
+    if residual == "squared" and robust is None and moments:
+        problem = _MomentProblem(anchors, ranges, w_mask, tags_b, state.tags_soa(tags_b)[0])
+    else:
+        problem = _DirectProblem(anchors, ranges, w_mask, tags_b, residual, robust, robust_scale)
 
     cost_out = torch.zeros(T, dtype=dtype)
     # The active set shrinks as frames converge, so late iterations touch only a few frames.
     idx = torch.arange(T)
-    d, wm, st = ranges, w_mask, state.take(idx)
-    cost = cost_of(st, d, wm)
+    st = state.take(idx)
+    cost = problem.cost(st)
     lam = torch.full((T,), 1e-3, dtype=dtype)
     nu = torch.full((T,), 2.0, dtype=dtype)
     eye = torch.eye(P, dtype=dtype)
     it = 0
     for it in range(1, max_iters + 1):
-        q, Jq = st.tags(tags_b)
-        r, dr_dq = _residuals(q, anchors, d, residual)
-        wgt = _robust_weights(r, robust, robust_scale)[0] * wm
-        H, g = _normal_equations(Jq, dr_dq, r, wgt)
+        H, g = problem.normal_equations(st)
         diag = H.diagonal(dim1=-2, dim2=-1).clamp_min(1e-12)
         dx = torch.linalg.solve(H + lam[:, None, None] * torch.diag_embed(diag) + 1e-12 * eye, -g)
         cand = st.step(dx, torch.ones(len(idx), dtype=torch.bool))
-        cost2 = cost_of(cand, d, wm)
+        cost2 = problem.cost(cand)
         better = torch.isfinite(cost2) & (cost2 < cost)
         rel = (cost - cost2) / cost.clamp_min(1e-30)
         # Nielsen's damping update from the gain ratio (actual / predicted cost decrease).
@@ -399,15 +521,13 @@ def solve_poses(
         done = (dx.abs().amax(-1) < step_tol) | (better & (rel < tol)) | (lam >= 1e9)
         if it == max_iters:
             done = torch.ones_like(done)
-        if _DEBUG:
-            print(f"iteration {it}: {len(idx)} active, {int(done.sum())} done")
         if bool(done.any()):
             state.put(idx[done], st.take(done))
             cost_out[idx[done]] = cost[done]
             keep = ~done
             if not bool(keep.any()):
                 break
-            idx, d, wm, st = idx[keep], d[keep], wm[keep], st.take(keep)
+            idx, st, problem = idx[keep], st.take(keep), problem.take(keep)
             cost, lam, nu = cost[keep], lam[keep], nu[keep]
     dop = _dop(state, tags_b, anchors, w_mask)
     status = torch.full((T,), STATUS_OK, dtype=torch.int8)
@@ -418,9 +538,9 @@ def solve_poses(
 
 def _dop(state, tags_b: Tensor, anchors: Tensor, w_mask: Tensor) -> Tensor:
     """Position dilution of precision of the range residual at ``state`` (inf if singular)."""
-    q, Jq = state.tags(tags_b)
+    q, Jq = state.tags_soa(tags_b)
     r, dr_dq = _residuals(q, anchors, torch.zeros_like(w_mask), "range")
-    H, _ = _normal_equations(Jq, dr_dq, r, w_mask)
+    H, _ = _assemble_soa(Jq, *_tag_blocks(dr_dq, r, w_mask))
     n_pos = 3 if state.dof == 6 else 2
     # Equilibrate before the Cholesky test so that the threshold is scale-free.
     s = H.diagonal(dim1=-2, dim2=-1).clamp_min(1e-30).rsqrt()

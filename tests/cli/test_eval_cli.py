@@ -48,7 +48,16 @@ def test_every_config_of_every_group_composes(group, tiny_dataset):
 
 @pytest.mark.parametrize("method", ["uls", "uls_calib"])
 def test_eval_run_writes_metrics(tmp_path, tiny_dataset, method):
-    cfg = _compose([f"method={method}", "data=folder", f"data.root={tiny_dataset}", "data.train=[a]", "data.val=[b]", "data.test=[c]"])
+    cfg = _compose(
+        [
+            f"method={method}",
+            "data=folder",
+            f"data.root={tiny_dataset}",
+            "data.train=[a]",
+            "data.val=[b]",
+            "data.test=[c]",
+        ]
+    )
     metrics = run(cfg, tmp_path / "run")
     on_disk = json.loads((tmp_path / "run" / "metrics.json").read_text())
     assert on_disk == metrics
@@ -66,9 +75,20 @@ def test_eval_rejects_unknown_split(tmp_path, tiny_dataset):
 def test_console_script_hydra_run_dir(tmp_path, tiny_dataset):
     out = tmp_path / "out"
     proc = subprocess.run(
-        [sys.executable, "-m", "nrio.cli.eval", "method=uls", "data=folder", f"data.root={tiny_dataset}",
-         "data.test=[c]", "data.val=[b]", f"hydra.run.dir={out}"],
-        capture_output=True, text=True, timeout=120,
+        [
+            sys.executable,
+            "-m",
+            "nrio.cli.eval",
+            "method=uls",
+            "data=folder",
+            f"data.root={tiny_dataset}",
+            "data.test=[c]",
+            "data.val=[b]",
+            f"hydra.run.dir={out}",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
     )
     assert proc.returncode == 0, proc.stderr
     assert "uls" in proc.stdout and (out / "metrics.json").is_file()
@@ -77,9 +97,21 @@ def test_console_script_hydra_run_dir(tmp_path, tiny_dataset):
 def test_console_script_bad_data_exits_with_message(tmp_path, tiny_dataset):
     (tiny_dataset / "c" / "ranges.csv").write_text("t,tag_id,anchor_id\n0,t0,a0\n")
     proc = subprocess.run(
-        [sys.executable, "-m", "nrio.cli.eval", "data=folder", f"data.root={tiny_dataset}",
-         "data.test=[c]", "data.val=[]", f"hydra.run.dir={tmp_path / 'out'}"],
-        capture_output=True, text=True, timeout=120,
+        [
+            sys.executable,
+            "-m",
+            "nrio.cli.eval",
+            "data=folder",
+            f"data.root={tiny_dataset}",
+            "data.test=[c]",
+            "data.val=[]",
+            f"hydra.run.dir={tmp_path / 'out'}",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
     )
     assert proc.returncode == 2
-    assert "ranges.csv" in proc.stderr + proc.stdout and "missing column" in proc.stderr + proc.stdout
+    assert (
+        "ranges.csv" in proc.stderr + proc.stdout and "missing column" in proc.stderr + proc.stdout
+    )

@@ -9,9 +9,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from nrio.data.synthetic import make_sequence
 from nrio.data.errors import DataFormatError
 from nrio.data.folder import read_sequence, read_split, write_sequence
+from nrio.data.synthetic import make_sequence
 
 
 def _same(a, b):
@@ -43,7 +43,9 @@ def test_planar_meta_round_trip(tmp_path):
     seq.meta.extra["source"] = "unit test"
     write_sequence(seq, tmp_path / "s")
     back = read_sequence(tmp_path / "s", cache=False)
-    assert back.meta.planar and back.meta.height == 0.964 and back.meta.extra["source"] == "unit test"
+    assert (
+        back.meta.planar and back.meta.height == 0.964 and back.meta.extra["source"] == "unit test"
+    )
 
 
 def test_cache_hit_and_invalidation(tmp_path):
@@ -112,7 +114,16 @@ def test_non_numeric_value(seq_dir):
     assert (e.line, e.column) == (5, "range") and "abc" in str(e)
 
 
-@pytest.mark.parametrize("bad,word", [("-1.5", "negative"), ("nan", "missing"), ("inf", "non-finite"), ("0", "zero"), ("5000", "implausible")])
+@pytest.mark.parametrize(
+    "bad,word",
+    [
+        ("-1.5", "negative"),
+        ("nan", "missing"),
+        ("inf", "non-finite"),
+        ("0", "zero"),
+        ("5000", "implausible"),
+    ],
+)
 def test_bad_range_values(seq_dir, bad, word):
     p = seq_dir / "ranges.csv"
     t, tag, anc, _ = p.read_text().splitlines()[6].split(",")

@@ -74,7 +74,9 @@ def test_indoor_uls_figures_reproduce_the_paper():
     test = {"test": read_split(root, ["mid"])}
     sq, _ = evaluate_method(ULS(residual="squared"), test, warmup=False)
     rg, _ = evaluate_method(ULS(residual="range"), test, warmup=False)
-    calib = ULSCalib(residual="range", bias_estimator="mean").fit(read_split(root, ["fast[0:0.85]", "slow[0:0.85]"]))
+    calib = ULSCalib(residual="range", bias_estimator="mean").fit(
+        read_split(root, ["fast[0:0.85]", "slow[0:0.85]"])
+    )
     cal, _ = evaluate_method(calib, test, warmup=False)
     assert 0.17 <= sq["uls/test/ape_xy_rmse"] <= 0.25
     assert 0.12 <= rg["uls/test/ape_xy_rmse"] <= 0.18

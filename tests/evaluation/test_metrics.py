@@ -38,14 +38,18 @@ def test_known_offsets_give_known_rmse():
 def test_rotation_error_degrees():
     seq = make_sequence(T=3)
     est = seq.gt.copy()
-    est[:, 3:] = (Rotation.from_quat(seq.gt[:, 3:]) * Rotation.from_euler("z", 10, degrees=True)).as_quat()
+    est[:, 3:] = (
+        Rotation.from_quat(seq.gt[:, 3:]) * Rotation.from_euler("z", 10, degrees=True)
+    ).as_quat()
     err = frame_errors(Trajectory(seq.t, est, np.ones(3, bool)), seq)
     np.testing.assert_allclose(err["rot_deg"], 10.0, atol=1e-6)
 
 
 def test_ground_truth_is_interpolated_at_estimate_times():
     t = np.array([0.0, 1.0])
-    poses = np.array([[0, 0, 0, 0, 0, 0, 1], [2, 0, 0, 0, 0, np.sin(np.pi / 4), np.cos(np.pi / 4)]], float)
+    poses = np.array(
+        [[0, 0, 0, 0, 0, 0, 1], [2, 0, 0, 0, 0, np.sin(np.pi / 4), np.cos(np.pi / 4)]], float
+    )
     mid = interpolate_poses(t, poses, np.array([0.5]))[0]
     np.testing.assert_allclose(mid[:3], [1, 0, 0])
     np.testing.assert_allclose(Rotation.from_quat(mid[3:]).as_euler("zyx", degrees=True)[0], 45)
@@ -76,12 +80,22 @@ def test_tum_round_trip(tmp_path):
 
 
 def test_runner_keys_and_files(tmp_path):
-    seqs = {"test": [make_sequence(T=30, name="s1", noise=0.01), make_sequence(T=20, name="s2", seed=2)]}
+    seqs = {
+        "test": [make_sequence(T=30, name="s1", noise=0.01), make_sequence(T=20, name="s2", seed=2)]
+    }
     metrics, trajs = evaluate_method(ULS(), seqs, out_dir=tmp_path)
-    for key in ("uls/test/ape_xy_rmse", "uls/test/ape_xyz_rmse", "uls/test/frames_per_s", "uls/test/s1/ape_xy_rmse", "uls/test/s2/num_frames"):
+    for key in (
+        "uls/test/ape_xy_rmse",
+        "uls/test/ape_xyz_rmse",
+        "uls/test/frames_per_s",
+        "uls/test/s1/ape_xy_rmse",
+        "uls/test/s2/num_frames",
+    ):
         assert key in metrics, key
     assert metrics["uls/test/num_frames"] == 50
-    pooled = np.concatenate([frame_errors(trajs["test"][n], s)["xy"] for n, s in zip(("s1", "s2"), seqs["test"])])
+    pooled = np.concatenate(
+        [frame_errors(trajs["test"][n], s)["xy"] for n, s in zip(("s1", "s2"), seqs["test"], strict=True)]
+    )
     assert metrics["uls/test/ape_xy_rmse"] == pytest.approx(np.sqrt((pooled**2).mean()))
     assert (tmp_path / "trajectories" / "test" / "s1.tum").is_file()
     assert (tmp_path / "trajectories" / "test" / "s1.gt.tum").is_file()

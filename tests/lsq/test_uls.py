@@ -18,8 +18,13 @@ from nrio.lsq.uls import STATUS_DEGENERATE, STATUS_OK, STATUS_TOO_FEW, solve_pos
 
 def _solve(seq, **kw):
     return solve_poses(
-        torch.from_numpy(seq.ranges), torch.from_numpy(seq.mask), torch.from_numpy(seq.anchors_w),
-        torch.from_numpy(seq.tags_b), planar=seq.meta.planar, height=seq.meta.height, **kw,
+        torch.from_numpy(seq.ranges),
+        torch.from_numpy(seq.mask),
+        torch.from_numpy(seq.anchors_w),
+        torch.from_numpy(seq.tags_b),
+        planar=seq.meta.planar,
+        height=seq.meta.height,
+        **kw,
     )
 
 
@@ -38,7 +43,15 @@ def test_exact_ranges_recover_pose(planar, residual):
 
 
 @pytest.mark.parametrize("planar", [False, True])
-@pytest.mark.parametrize("residual,robust,scale", [("squared", None, 0.1), ("range", None, 0.1), ("range", "huber", 0.05), ("squared", "cauchy", 0.5)])
+@pytest.mark.parametrize(
+    "residual,robust,scale",
+    [
+        ("squared", None, 0.1),
+        ("range", None, 0.1),
+        ("range", "huber", 0.05),
+        ("squared", "cauchy", 0.5),
+    ],
+)
 def test_matches_scipy_least_squares(planar, residual, robust, scale):
     seq = make_sequence(T=25, planar=planar, noise=0.05, seed=3)
     mask = seq.mask.copy()
@@ -48,8 +61,14 @@ def test_matches_scipy_least_squares(planar, residual, robust, scale):
     ranges = seq.ranges + (rng.random(mask.shape) < 0.05) * 1.5
     seq = dataclasses.replace(seq, mask=mask, ranges=ranges)
     res = _solve(
-        seq, residual=residual, robust=robust, robust_scale=scale, init=torch.from_numpy(seq.gt),
-        tol=1e-14, step_tol=1e-10, max_iters=200,
+        seq,
+        residual=residual,
+        robust=robust,
+        robust_scale=scale,
+        init=torch.from_numpy(seq.gt),
+        tol=1e-14,
+        step_tol=1e-10,
+        max_iters=200,
     )
     agree = 0
     for k in range(len(seq)):
@@ -59,8 +78,16 @@ def test_matches_scipy_least_squares(planar, residual, robust, scale):
         else:
             x0 = np.concatenate([gt[:3], Rotation.from_quat(gt[3:]).as_rotvec()])
         ref = solve_frame_scipy(
-            seq.ranges[k], seq.mask[k], seq.anchors_w, seq.tags_b, x0, planar=planar,
-            height=seq.meta.height, residual=residual, robust=robust, robust_scale=scale,
+            seq.ranges[k],
+            seq.mask[k],
+            seq.anchors_w,
+            seq.tags_b,
+            x0,
+            planar=planar,
+            height=seq.meta.height,
+            residual=residual,
+            robust=robust,
+            robust_scale=scale,
         )
         ours = res.poses[k].numpy()
         c_ours, c_ref = (_cost(seq, k, p, residual, robust, scale) for p in (ours, ref))
@@ -82,7 +109,11 @@ def _cost(seq, k, pose, residual, robust, scale):
     if robust is None:
         return float((r**2).sum())
     a = np.abs(r) / scale
-    rho = np.where(a <= 1, r**2, scale**2 * (2 * a - 1)) if robust == "huber" else scale**2 * np.log1p(a**2)
+    rho = (
+        np.where(a <= 1, r**2, scale**2 * (2 * a - 1))
+        if robust == "huber"
+        else scale**2 * np.log1p(a**2)
+    )
     return float(rho.sum())
 
 
@@ -141,7 +172,13 @@ def test_unknown_options_raise(kw):
 def test_planar_needs_height():
     seq = make_sequence(T=3, planar=True)
     with pytest.raises(ValueError, match="height"):
-        solve_poses(torch.from_numpy(seq.ranges), torch.from_numpy(seq.mask), torch.from_numpy(seq.anchors_w), torch.from_numpy(seq.tags_b), planar=True)
+        solve_poses(
+            torch.from_numpy(seq.ranges),
+            torch.from_numpy(seq.mask),
+            torch.from_numpy(seq.anchors_w),
+            torch.from_numpy(seq.tags_b),
+            planar=True,
+        )
 
 
 def test_uls_method_holds_last_valid_pose():
@@ -164,7 +201,9 @@ def test_uls_calib_removes_constant_pair_biases():
     test = dataclasses.replace(test, ranges=test.ranges + bias)
     calib = ULSCalib(residual="range").fit([train])
     np.testing.assert_allclose(calib.bias.table(test), bias, atol=0.01)
-    err_raw = np.linalg.norm(ULS(residual="range").estimate(test).poses[:, :2] - test.gt[:, :2], axis=1)
+    err_raw = np.linalg.norm(
+        ULS(residual="range").estimate(test).poses[:, :2] - test.gt[:, :2], axis=1
+    )
     err_cal = np.linalg.norm(calib.estimate(test).poses[:, :2] - test.gt[:, :2], axis=1)
     assert np.sqrt((err_cal**2).mean()) < 0.3 * np.sqrt((err_raw**2).mean())
 
@@ -176,3 +215,15 @@ def test_uls_calib_requires_fit_and_ground_truth():
     no_gt = dataclasses.replace(seq, gt=None, gt_t=None)
     with pytest.raises(ValueError, match="ground truth"):
         ULSCalib().fit([no_gt])
+
+
+@pytest.mark.parametrize("planar", [False, True])
+def test_moment_path_equals_anchor_by_anchor(planar):
+    seq = make_sequence(T=30, planar=planar, noise=0.05, seed=7)
+    mask = seq.mask & (np.random.default_rng(0).random(seq.mask.shape) > 0.3)
+    seq = dataclasses.replace(seq, mask=mask)
+    a = _solve(seq, residual="squared", moments=True)
+    b = _solve(seq, residual="squared", moments=False)
+    np.testing.assert_allclose(a.poses.numpy(), b.poses.numpy(), atol=1e-6)
+    np.testing.assert_allclose(a.cost.numpy(), b.cost.numpy(), rtol=1e-6, atol=1e-9)
+    assert torch.equal(a.status, b.status)

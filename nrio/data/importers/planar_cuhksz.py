@@ -49,7 +49,9 @@ def load_track(src: str | Path, track: str) -> Sequence:
     uwb = read_table(uwb_path, ["datenum", *range_cols])
     mc = read_table(mc_path, ["datenum", "x", "y", "yaw_deg"])
     if len(uwb) != len(mc) or not np.array_equal(uwb["datenum"].values, mc["datenum"].values):
-        raise DataFormatError(mc_path, f"timestamps do not match those of {uwb_path.name} row by row")
+        raise DataFormatError(
+            mc_path, f"timestamps do not match those of {uwb_path.name} row by row"
+        )
     day = uwb["datenum"].to_numpy()
     # datenum resolves ~1e-5 s; round so that the written times are exact decimals.
     t = np.round((day - day[0]) * SECONDS_PER_DAY, 5)
