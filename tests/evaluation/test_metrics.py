@@ -94,7 +94,10 @@ def test_runner_keys_and_files(tmp_path):
         assert key in metrics, key
     assert metrics["uls/test/num_frames"] == 50
     pooled = np.concatenate(
-        [frame_errors(trajs["test"][n], s)["xy"] for n, s in zip(("s1", "s2"), seqs["test"], strict=True)]
+        [
+            frame_errors(trajs["test"][n], s)["xy"]
+            for n, s in zip(("s1", "s2"), seqs["test"], strict=True)
+        ]
     )
     assert metrics["uls/test/ape_xy_rmse"] == pytest.approx(np.sqrt((pooled**2).mean()))
     assert (tmp_path / "trajectories" / "test" / "s1.tum").is_file()
