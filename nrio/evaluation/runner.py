@@ -36,7 +36,8 @@ def evaluate_method(
     Args:
         method: has ``name`` and ``estimate(Sequence) -> Trajectory``.
         splits: split name -> sequences.
-        out_dir: if given, TUM files go to ``out_dir/trajectories/<split>/<seq>[.gt].tum``.
+        out_dir: if given, TUM files go to
+            ``out_dir/trajectories/<method>/<split>/<seq>[.gt].tum``.
         warmup: run once on a short slice before timing (start-up excluded from frames_per_s).
 
     Returns:
@@ -59,7 +60,7 @@ def evaluate_method(
             frames += len(seq)
             trajectories[split][seq.name] = traj
             if out_dir is not None:
-                base = Path(out_dir) / "trajectories" / split
+                base = Path(out_dir) / "trajectories" / name / split
                 write_tum(base / f"{safe_name(seq.name)}.tum", traj.t, traj.poses)
                 if seq.has_gt:
                     from nrio.geometry.poses import interpolate_poses

@@ -63,7 +63,7 @@ def test_eval_run_writes_metrics(tmp_path, tiny_dataset, method):
     assert on_disk == metrics
     assert f"{method}/test/ape_xy_rmse" in metrics and f"{method}/val/b/ape_xy_rmse" in metrics
     assert metrics[f"{method}/test/ape_xy_rmse"] < 0.1
-    assert (tmp_path / "run" / "trajectories" / "test" / "c.tum").is_file()
+    assert (tmp_path / "run" / "trajectories" / method / "test" / "c.tum").is_file()
 
 
 def test_eval_rejects_unknown_split(tmp_path, tiny_dataset):

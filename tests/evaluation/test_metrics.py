@@ -100,8 +100,8 @@ def test_runner_keys_and_files(tmp_path):
         ]
     )
     assert metrics["uls/test/ape_xy_rmse"] == pytest.approx(np.sqrt((pooled**2).mean()))
-    assert (tmp_path / "trajectories" / "test" / "s1.tum").is_file()
-    assert (tmp_path / "trajectories" / "test" / "s1.gt.tum").is_file()
+    assert (tmp_path / "trajectories" / "uls" / "test" / "s1.tum").is_file()
+    assert (tmp_path / "trajectories" / "uls" / "test" / "s1.gt.tum").is_file()
     write_json(tmp_path / "m.json", metrics)
     assert json.loads((tmp_path / "m.json").read_text()) == metrics
     with pytest.raises(ValueError):

@@ -1,0 +1,9 @@
+# UG: the UWB graph network alone; its prior is its own previous estimate.
+defaults:
+  - components/graph_net@graph_net: gat
+  - _self_
+_target_: nrio.models.fusion.RangingOdometry
+name: ug
+use_ls: false          # ULSG: add the ULS x, y in N to the body node
+prior_residual: false  # add (range predicted from the prior - measured range) to anchor nodes
+length_scale: 1.0      # metres per network length unit (set per scene by the experiment)

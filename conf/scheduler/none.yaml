@@ -1,0 +1,1 @@
+# No scheduler: constant learning rate.

@@ -1,0 +1,49 @@
+# nrio-train: train a model variant, then evaluate it online on val and test next to the
+# classical baselines. `nrio-train` alone runs experiment=indoor model=ulsg.
+defaults:
+  - _self_                               # first: groups and the experiment override it
+  - data: indoor
+  - model: ulsg
+  - loss: combined
+  - optimizer: adam
+  - scheduler: cosine
+  - trainer: cpu
+  - logger: tensorboard
+  - callbacks: default
+  - experiment: indoor
+  - method@baselines.uls: uls            # classical baselines run in the same table
+  - method@baselines.uls_calib: uls_calib
+  - debug: null                          # debug=smoke: a tiny run (applied last)
+
+seed: 0
+threads: null            # torch intra-op threads (null: torch's default)
+ckpt_path: null          # resume: a checkpoint path, or "last"
+windows:                 # the datamodule (datamodules.WindowDataModule)
+  window: 16             # steps per training window (K)
+  stride: 8              # steps between window starts
+  batch_size: 64
+  val_window: 64
+  num_workers: 0
+prior_uls:               # the least-squares prior of ULSG (nrio.lsq.uls.solve_poses)
+  residual: squared
+module:                  # nrio.training.module.NRIOModule
+  init_pos_sigma: 0.05   # m, noise on the ground-truth start of a training window
+  init_yaw_sigma_deg: 3.0
+  init_uls_prob: 0.3     # probability of starting a window from its ULS pose instead
+  tbptt: null            # truncated BPTT length in steps (null: whole window)
+augment:
+  anchor_dropout: {p: 0.1, p_measurement: 0.02}
+  range_noise: {sigma: 0.01}
+evaluate:
+  splits: [val, test]    # online passes after training (baselines: cfg.baselines)
+paths:
+  run_dir: ${hydra:runtime.output_dir}
+
+hydra:
+  run:
+    dir: outputs/train/${model.name}/${now:%Y-%m-%d_%H-%M-%S-%f}
+  sweep:
+    dir: multirun/train/${now:%Y-%m-%d_%H-%M-%S}
+    subdir: ${hydra.job.override_dirname}
+  job:
+    chdir: false

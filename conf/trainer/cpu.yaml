@@ -1,0 +1,11 @@
+_target_: lightning.Trainer
+accelerator: cpu
+devices: 1
+max_epochs: 10
+gradient_clip_val: 1.0
+log_every_n_steps: 10
+deterministic: true
+num_sanity_val_steps: 0
+enable_progress_bar: true
+limit_train_batches: 1.0
+limit_val_batches: 1.0

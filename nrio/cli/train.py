@@ -1,0 +1,180 @@
+"""``nrio-train [experiment=...] [model=...]``: train a variant, evaluate it online, compare.
+
+At the end of a run the run directory holds ``metrics.json`` (keys ``<method>/<split>/<metric>``
+for the model and the baselines), TUM trajectories, the best and last checkpoints, TensorBoard
+events and the resolved config.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import hydra
+import lightning as L
+import torch
+from hydra.core.hydra_config import HydraConfig
+from hydra.utils import instantiate
+from omegaconf import DictConfig, OmegaConf, open_dict
+
+from nrio.config import config_dir
+from nrio.data.errors import DataFormatError
+from nrio.evaluation.report import print_table
+from nrio.evaluation.runner import evaluate_method, write_json
+from nrio.training.augment import AnchorDropout, RangeNoise
+from nrio.training.module import NRIOModule
+from nrio.training.online import ModelMethod
+
+log = logging.getLogger("nrio.train")
+
+
+def _git_commit() -> str:
+    try:
+        return (
+            subprocess.run(
+                ["git", "rev-parse", "HEAD"],
+                capture_output=True,
+                text=True,
+                timeout=5,
+                cwd=Path(__file__).resolve().parent,
+            ).stdout.strip()
+            or "unknown"
+        )
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+def _check_writable(run_dir: Path) -> None:
+    """Fail at start, not after hours of training, if outputs cannot be written."""
+    run_dir.mkdir(parents=True, exist_ok=True)
+    probe = run_dir / ".write_test"
+    try:
+        probe.write_text("ok")
+        probe.unlink()
+    except OSError as e:
+        raise OSError(f"run directory {run_dir} is not writable: {e}") from e
+
+
+def build(cfg: DictConfig):
+    """Instantiate datamodule, LightningModule and Trainer from a composed config."""
+    from datamodules import WindowDataModule
+
+    dm = WindowDataModule(
+        data=OmegaConf.to_container(cfg.data, resolve=True),
+        uls=OmegaConf.to_container(cfg.prior_uls, resolve=True),
+        seed=cfg.seed,
+        **cfg.windows,
+    )
+    model = instantiate(cfg.model)
+    scheduler = (
+        instantiate(cfg.scheduler) if cfg.get("scheduler") and "_target_" in cfg.scheduler else None
+    )
+    augment = []
+    if cfg.augment.get("anchor_dropout"):
+        augment.append(AnchorDropout(**cfg.augment.anchor_dropout))
+    if cfg.augment.get("range_noise"):
+        augment.append(RangeNoise(**cfg.augment.range_noise))
+    module = NRIOModule(
+        model, instantiate(cfg.loss), instantiate(cfg.optimizer), scheduler, augment, **cfg.module
+    )
+    logger = instantiate(cfg.logger) if cfg.get("logger") and "_target_" in cfg.logger else False
+    callbacks = [instantiate(c) for c in (cfg.get("callbacks") or {}).values() if "_target_" in c]
+    trainer = instantiate(
+        cfg.trainer, logger=logger, callbacks=callbacks, default_root_dir=cfg.paths.run_dir
+    )
+    return dm, module, trainer
+
+
+def run(cfg: DictConfig, run_dir: Path) -> dict[str, float]:
+    """The body of ``nrio-train`` (tests call it without Hydra's main)."""
+    t_start = time.perf_counter()
+    run_dir = Path(run_dir)
+    _check_writable(run_dir)
+    with open_dict(cfg):
+        cfg.paths.run_dir = str(run_dir)
+    if cfg.threads:
+        torch.set_num_threads(int(cfg.threads))
+    L.seed_everything(cfg.seed, workers=True)
+    (run_dir / "config.yaml").write_text(
+        f"# git commit: {_git_commit()}\n" + OmegaConf.to_yaml(cfg, resolve=True)
+    )
+    log.info("resolved config:\n%s", OmegaConf.to_yaml(cfg, resolve=True))
+
+    dm, module, trainer = build(cfg)
+    dm.setup()
+    ckpt_path = cfg.ckpt_path
+    if ckpt_path == "last":
+        last = run_dir / "checkpoints" / "last.ckpt"
+        ckpt_path = str(last) if last.is_file() else None
+    trainer.fit(module, datamodule=dm, ckpt_path=ckpt_path)
+
+    best = (
+        getattr(trainer.checkpoint_callback, "best_model_path", "")
+        if trainer.checkpoint_callback
+        else ""
+    )
+    if best and os.path.isfile(best):
+        state = torch.load(best, map_location="cpu", weights_only=False)["state_dict"]
+        module.load_state_dict(state)
+        log.info("evaluating the best checkpoint %s", best)
+    splits = {s: dm.sequences[s] for s in cfg.evaluate.splits if dm.sequences.get(s)}
+    name = module.model.name
+    metrics, _ = evaluate_method(
+        ModelMethod(module.model, OmegaConf.to_container(cfg.prior_uls, resolve=True)),
+        splits,
+        out_dir=run_dir,
+        warmup=False,
+    )
+    methods = [name]
+    for bcfg in (cfg.get("baselines") or {}).values():
+        method = instantiate(bcfg)
+        if method.needs_training:
+            method.fit(dm.sequences["train"])
+        m, _ = evaluate_method(method, splits, out_dir=run_dir)
+        metrics.update(m)
+        methods.append(method.name)
+    metrics[f"{name}/train/wall_s"] = time.perf_counter() - t_start
+    write_json(run_dir / "metrics.json", metrics)
+    print_table(metrics, methods, list(splits))
+    if trainer.logger and hasattr(trainer.logger, "log_hyperparams"):
+        hp = {
+            "model": name,
+            "seed": cfg.seed,
+            **{k: v for k, v in OmegaConf.to_container(cfg.windows).items()},
+        }
+        final = {
+            f"final/{k}": v
+            for k, v in metrics.items()
+            if k.startswith(f"{name}/") and k.count("/") == 2
+        }
+        trainer.logger.log_hyperparams(hp, final)
+    test_key = f"{name}/test/ape_xy_rmse"
+    log.info(
+        "done in %.0f s: %s = %s; outputs in %s",
+        metrics[f"{name}/train/wall_s"],
+        test_key,
+        f"{metrics[test_key]:.4f} m" if test_key in metrics else "n/a",
+        run_dir,
+    )
+    return metrics
+
+
+@hydra.main(version_base="1.3", config_path=config_dir(), config_name="train")
+def _main(cfg: DictConfig) -> None:
+    try:
+        run(cfg, Path(HydraConfig.get().runtime.output_dir))
+    except DataFormatError as e:
+        log.error("bad input data: %s", e)
+        sys.exit(2)
+
+
+def main() -> None:
+    _main()
+
+
+if __name__ == "__main__":
+    main()

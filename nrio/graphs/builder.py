@@ -1,0 +1,82 @@
+"""Heterogeneous UWB graphs, built vectorized for a batch of time steps.
+
+One graph per (window, step) item of a batch, all in one `HeteroData`:
+- an **anchor** node per valid tag-anchor measurement: the anchor's position in N and the range
+  (an anchor seen by several tags is duplicated, as in the paper);
+- a **tag** node per tag: its lever arm in B;
+- a **body** node: the pose prior in N and whatever the model variant adds (ULS x, y in N,
+  inertial features).
+Edges only carry connectivity: anchor -> tag (the measurement), tag -> body, and their reverses so
+that every node type receives messages in `HeteroConv`. Missing measurements simply have no
+node; a graph may have no anchor node at all.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+from torch_geometric.data import HeteroData
+
+ANCHOR_TO_TAG = ("anchor", "measures", "tag")
+TAG_TO_ANCHOR = ("tag", "measured_by", "anchor")
+TAG_TO_BODY = ("tag", "part_of", "body")
+BODY_TO_TAG = ("body", "has", "tag")
+EDGE_TYPES = (ANCHOR_TO_TAG, TAG_TO_ANCHOR, TAG_TO_BODY, BODY_TO_TAG)
+
+
+def build_graphs(
+    anchors_n: Tensor,
+    ranges: Tensor,
+    mask: Tensor,
+    tags_b: Tensor,
+    tag_valid: Tensor,
+    body_x: Tensor,
+    anchor_extra: Tensor | None = None,
+) -> HeteroData:
+    """One batched heterogeneous graph for B items.
+
+    Args:
+        anchors_n: [B, A, 3] anchor positions in each item's N.
+        ranges: [B, M, A] ranges (m); only entries with ``mask`` are used.
+        mask: [B, M, A] bool, valid measurements (False for padding too).
+        tags_b: [B, M, 3] tag lever arms in B.
+        tag_valid: [B, M] bool, real tags (False for padding).
+        body_x: [B, F] body features.
+        anchor_extra: optional [B, M, A, E] extra per-measurement features.
+
+    Returns:
+        HeteroData with ``x`` per node type, the four edge types, and ``anchor.batch``,
+        ``tag.batch`` (item index of each node) and ``num_items``.
+    """
+    B, M, A = mask.shape
+    mask = mask & tag_valid[:, :, None]
+    b, m, a = mask.nonzero(as_tuple=True)  # one anchor node per valid measurement
+    x_anchor = torch.cat([anchors_n[b, a], ranges[b, m, a, None]], dim=-1)
+    if anchor_extra is not None:
+        x_anchor = torch.cat([x_anchor, anchor_extra[b, m, a]], dim=-1)
+    # Tag nodes are numbered item-major among the real tags.
+    tag_index = torch.full((B, M), -1, dtype=torch.long, device=mask.device)
+    tb, tm = tag_valid.nonzero(as_tuple=True)
+    tag_index[tb, tm] = torch.arange(len(tb), device=mask.device)
+    anchor_ids = torch.arange(len(b), device=mask.device)
+    a2t = torch.stack([anchor_ids, tag_index[b, m]])
+    t2b = torch.stack([tag_index[tb, tm], tb])
+
+    data = HeteroData()
+    data["anchor"].x = x_anchor
+    data["anchor"].batch = b
+    data["tag"].x = tags_b[tb, tm]
+    data["tag"].batch = tb
+    data["body"].x = body_x
+    data["body"].batch = torch.arange(B, device=mask.device)
+    data[ANCHOR_TO_TAG].edge_index = a2t
+    data[TAG_TO_ANCHOR].edge_index = a2t.flip(0)
+    data[TAG_TO_BODY].edge_index = t2b
+    data[BODY_TO_TAG].edge_index = t2b.flip(0)
+    data.num_items = B
+    return data
+
+
+def anchors_per_item(graph: HeteroData) -> Tensor:
+    """Number of anchor nodes (valid measurements) of each item [B]."""
+    return torch.bincount(graph["anchor"].batch, minlength=graph.num_items)

@@ -1,0 +1,160 @@
+"""The one LightningModule of nrio: any variant's model, the combined loss, optimizer, logging."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+
+import lightning as L
+import numpy as np
+import roma
+import torch
+from torch import Tensor
+
+from nrio.models.fusion import RangingOdometry
+from nrio.training.losses import CombinedLoss
+
+
+class NRIOModule(L.LightningModule):
+    """Trains a `RangingOdometry` variant on windows unrolled like at test time.
+
+    Args:
+        model: the variant (UG, ULSG, ...), assembled from config.
+        loss: the combined loss.
+        optimizer: partial of a torch optimizer (params -> optimizer).
+        scheduler: optional partial of a LR scheduler (optimizer -> scheduler), stepped per epoch.
+        augment: callables applied to training batches.
+        init_pos_sigma: std (m) of the noise on the ground-truth start pose of a training window.
+        init_yaw_sigma_deg: std (degrees) of the yaw noise on that start pose.
+        init_uls_prob: probability that a training window starts from its ULS pose instead.
+        tbptt: truncated back-propagation length (steps; None = the whole window).
+    """
+
+    def __init__(
+        self,
+        model: RangingOdometry,
+        loss: CombinedLoss,
+        optimizer: Callable,
+        scheduler: Callable | None = None,
+        augment: list[Callable] | None = None,
+        init_pos_sigma: float = 0.05,
+        init_yaw_sigma_deg: float = 3.0,
+        init_uls_prob: float = 0.3,
+        tbptt: int | None = None,
+    ):
+        super().__init__()
+        self.model = model
+        self.loss = loss
+        self.optimizer_factory = optimizer
+        self.scheduler_factory = scheduler
+        self.augment = list(augment or [])
+        self.init_pos_sigma = init_pos_sigma
+        self.init_yaw_sigma = math.radians(init_yaw_sigma_deg)
+        self.init_uls_prob = init_uls_prob
+        self.tbptt = tbptt
+        self._val_sq: list[Tensor] = []
+        self._val_sq_xyz: list[Tensor] = []
+        self._val_plot: dict[str, np.ndarray] | None = None
+
+    # ---------------------------------------------------------------- start of a window
+    def initial_pose(self, batch: dict[str, Tensor], train: bool) -> tuple[Tensor, Tensor]:
+        p_gt, R_gt = batch["gt_p_w"][:, 0], batch["gt_R_w"][:, 0]
+        uls_ok = batch["uls_valid"][:, 0]
+        p_uls, R_uls = batch["uls_pos_w"][:, 0], batch["uls_R_w"][:, 0]
+        if not train:  # as at test time: start from ULS where it has a solution
+            return (
+                torch.where(uls_ok[:, None], p_uls, p_gt),
+                torch.where(uls_ok[:, None, None], R_uls, R_gt),
+            )
+        B = p_gt.shape[0]
+        noise_p = torch.randn_like(p_gt) * self.init_pos_sigma
+        noise_p[:, 2] = torch.where(batch["planar"], torch.zeros_like(noise_p[:, 2]), noise_p[:, 2])
+        yaw = torch.randn(B, dtype=p_gt.dtype, device=p_gt.device) * self.init_yaw_sigma
+        dR = roma.rotvec_to_rotmat(
+            torch.stack([torch.zeros_like(yaw), torch.zeros_like(yaw), yaw], -1)
+        )
+        p0, R0 = p_gt + noise_p, dR @ R_gt
+        use_uls = uls_ok & (torch.rand(B, device=p_gt.device) < self.init_uls_prob)
+        return (
+            torch.where(use_uls[:, None], p_uls, p0),
+            torch.where(use_uls[:, None, None], R_uls, R0),
+        )
+
+    def _forward_loss(self, batch: dict[str, Tensor], train: bool):
+        p0, R0 = self.initial_pose(batch, train)
+        out = self.model.rollout(batch, p0, R0, tbptt=self.tbptt if train else None)
+        losses = self.loss(out, batch["gt_p_w"], batch["gt_R_w"], batch["n_center"], batch["n_rot"])
+        return out, losses
+
+    # ------------------------------------------------------------------------ steps
+    def training_step(self, batch: dict[str, Tensor], batch_idx: int) -> Tensor:
+        for aug in self.augment:
+            batch = aug(batch)
+        _, losses = self._forward_loss(batch, train=True)
+        B = batch["ranges"].shape[0]
+        for k, v in losses.items():
+            self.log(
+                f"train/{k}", v, prog_bar=k == "loss", batch_size=B, on_step=True, on_epoch=True
+            )
+        if not torch.isfinite(losses["loss"]):
+            raise FloatingPointError(f"non-finite training loss at step {self.global_step}")
+        return losses["loss"]
+
+    def validation_step(self, batch: dict[str, Tensor], batch_idx: int) -> None:
+        out, losses = self._forward_loss(batch, train=False)
+        B = batch["ranges"].shape[0]
+        for k, v in losses.items():
+            self.log(f"val/{k}", v, batch_size=B, on_epoch=True)
+        d = out["p_w"] - batch["gt_p_w"]
+        self._val_sq.append((d[..., :2] ** 2).sum(-1).flatten().detach().cpu())
+        self._val_sq_xyz.append((d**2).sum(-1).flatten().detach().cpu())
+        if batch_idx == 0:
+            self._val_plot = {
+                "est": out["p_w"][0].detach().cpu().numpy(),
+                "gt": batch["gt_p_w"][0].cpu().numpy(),
+                "uls": batch["uls_pos_w"][0].cpu().numpy(),
+            }
+
+    def on_validation_epoch_end(self) -> None:
+        if not self._val_sq:
+            return
+        sq = torch.cat(self._val_sq)
+        sq_xyz = torch.cat(self._val_sq_xyz)
+        self.log("val/ape_xy_rmse", sq.mean().sqrt())
+        self.log("val/ape_xyz_rmse", sq_xyz.mean().sqrt())
+        self._val_sq.clear()
+        self._val_sq_xyz.clear()
+        self._log_figure()
+
+    def _log_figure(self) -> None:
+        exp = getattr(self.logger, "experiment", None)
+        if self._val_plot is None or not hasattr(exp, "add_figure"):
+            return
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        fig, ax = plt.subplots(figsize=(5, 5))
+        for key, style in (("gt", "k-"), ("uls", "b."), ("est", "g-")):
+            xy = self._val_plot[key]
+            ax.plot(xy[:, 0], xy[:, 1], style, label=key, ms=2)
+        ax.set_aspect("equal")
+        ax.set_xlabel("x [m]")
+        ax.set_ylabel("y [m]")
+        ax.legend()
+        ax.set_title(f"first validation window, epoch {self.current_epoch}")
+        exp.add_figure("val/trajectory", fig, global_step=self.global_step)
+        plt.close(fig)
+
+    def configure_optimizers(self):
+        opt = self.optimizer_factory(params=self.parameters())
+        if self.scheduler_factory is None:
+            return opt
+        return {
+            "optimizer": opt,
+            "lr_scheduler": {
+                "scheduler": self.scheduler_factory(optimizer=opt),
+                "interval": "epoch",
+            },
+        }

@@ -1,0 +1,96 @@
+"""nrio-train: every config composes; a tiny CPU smoke run of each variant writes its outputs."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+from hydra import compose, initialize_config_dir
+from hydra.utils import instantiate
+
+from nrio.cli.train import build, run
+from nrio.config import config_dir
+from nrio.data.folder import write_sequence
+from nrio.data.synthetic import make_sequence
+
+CONF = Path(config_dir())
+GROUPS = [
+    "model",
+    "loss",
+    "optimizer",
+    "scheduler",
+    "trainer",
+    "logger",
+    "callbacks",
+    "experiment",
+    "debug",
+    "data",
+]
+
+
+@pytest.fixture(scope="module")
+def tiny_root(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("tiny")
+    for i, name in enumerate(("a", "b", "c")):
+        write_sequence(
+            make_sequence(T=120, planar=True, noise=0.02, seed=i, name=name), root / name
+        )
+    return root
+
+
+def _compose(overrides: list[str]):
+    with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
+        return compose("train", overrides=overrides)
+
+
+def _tiny(root: Path, *extra: str) -> list[str]:
+    return [
+        "data=folder",
+        f"data.root={root}",
+        "data.train=[a]",
+        "data.val=[b]",
+        "data.test=[c]",
+        "debug=smoke",
+        *extra,
+    ]
+
+
+@pytest.mark.parametrize("group", GROUPS)
+def test_every_yaml_of_every_group_composes_and_instantiates(group, tiny_root, tmp_path):
+    for yaml_file in sorted((CONF / group).glob("*.yaml")):
+        if group == "model" and yaml_file.parent.name != "model":
+            continue
+        over = [f"{group}={yaml_file.stem}"]
+        if group == "data" and yaml_file.stem == "folder":
+            over.append(f"data.root={tiny_root}")
+        if group != "data":
+            over = _tiny(tiny_root, *over)
+        cfg = _compose(over)
+        cfg.paths.run_dir = str(tmp_path)
+        if group == "data":
+            assert Path(cfg.data.root).is_dir()
+            continue
+        dm, module, trainer = build(cfg)
+        assert module.model.name == cfg.model.name
+        for b in cfg.baselines.values():
+            instantiate(b)
+
+
+@pytest.mark.parametrize("variant", ["ug", "ulsg"])
+def test_smoke_run_of_each_variant(variant, tiny_root, tmp_path):
+    cfg = _compose(_tiny(tiny_root, f"model={variant}", "logger=tensorboard"))
+    metrics = run(cfg, tmp_path)
+    on_disk = json.loads((tmp_path / "metrics.json").read_text())
+    assert on_disk == metrics
+    for key in (
+        f"{variant}/test/ape_xy_rmse",
+        f"{variant}/val/b/ape_xy_rmse",
+        "uls/test/ape_xy_rmse",
+        "uls_calib/test/ape_xy_rmse",
+    ):
+        assert key in metrics, key
+    assert (tmp_path / "checkpoints" / "last.ckpt").is_file()
+    assert (tmp_path / "trajectories" / variant / "test" / "c.tum").is_file()
+    assert list((tmp_path / "tensorboard").glob("events.out.tfevents.*"))
+    assert (tmp_path / "config.yaml").read_text().startswith("# git commit:")
