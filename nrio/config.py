@@ -3,6 +3,9 @@
 Resolvers:
 - ``${nrio.resource:datasets/planar_uwb_cuhksz}``: a path inside the installed package's
   ``nrio/resources`` (the embedded datasets).
+- ``${nrio.sim:tunnel,0}``: the root of a simulated dataset (scene, seed), generated and cached on
+  first use (`nrio.sim.generate.ensure_dataset`).
+- ``${nrio.sim_split:tunnel,train}``: the sequence names of a simulated split.
 """
 
 from __future__ import annotations
@@ -23,9 +26,26 @@ def resource(rel: str) -> str:
     return str(path)
 
 
+def sim_dataset(scene: str, seed: int = 0) -> str:
+    from nrio.sim.generate import ensure_dataset  # lazy: nrio.sim imports this module
+
+    return str(ensure_dataset(scene, seed=int(seed)))
+
+
+def sim_split(scene: str, split: str) -> list[str]:
+    from nrio.sim.generate import split_names
+
+    return split_names(scene, split)
+
+
 def register_resolvers() -> None:
-    if not OmegaConf.has_resolver("nrio.resource"):
-        OmegaConf.register_new_resolver("nrio.resource", resource)
+    for name, fn in (
+        ("nrio.resource", resource),
+        ("nrio.sim", sim_dataset),
+        ("nrio.sim_split", sim_split),
+    ):
+        if not OmegaConf.has_resolver(name):
+            OmegaConf.register_new_resolver(name, fn)
 
 
 def config_dir() -> str:

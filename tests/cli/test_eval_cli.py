@@ -42,6 +42,8 @@ def test_every_config_of_every_group_composes(group, tiny_dataset):
         cfg = _compose(overrides)
         if group == "method":
             assert instantiate(cfg.method).name == yaml_file.stem
+        elif yaml_file.stem.startswith("sim_"):  # the root would generate the scene: names only
+            assert cfg.data.train and cfg.data.test
         else:
             assert Path(cfg.data.root).is_dir()
 

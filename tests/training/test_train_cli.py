@@ -69,7 +69,10 @@ def test_every_yaml_of_every_group_composes_and_instantiates(group, tiny_root, t
         cfg = _compose(over)
         cfg.paths.run_dir = str(tmp_path)
         if group == "data":
-            assert Path(cfg.data.root).is_dir()
+            if yaml_file.stem.startswith("sim_"):  # the root would generate the scene
+                assert cfg.data.train and cfg.data.test
+            else:
+                assert Path(cfg.data.root).is_dir()
             continue
         dm, module, trainer = build(cfg)
         assert module.model.name == cfg.model.name

@@ -1,0 +1,60 @@
+"""``nrio-sim scene=indoor|outdoor|tunnel seed=0 out=DIR``: write a simulated dataset.
+
+DIR receives one directory per sequence (``train_000``, ..., ``val_000``, ..., ``test_000``, ...)
+in the generic format plus the simulator's labels, and ``splits.yaml``, ``scene.yaml`` and
+``scene.png`` (see docs/simulator.md).
+"""
+
+from __future__ import annotations
+
+import logging
+import sys
+import time
+from pathlib import Path
+
+import hydra
+from omegaconf import DictConfig, OmegaConf
+
+from nrio.config import config_dir
+from nrio.sim.generate import write_dataset
+
+log = logging.getLogger("nrio.sim")
+
+
+def run(cfg: DictConfig) -> Path:
+    """The body of ``nrio-sim`` (also called by tests without Hydra's main)."""
+    scene = OmegaConf.to_container(cfg.scene, resolve=True)
+    t0 = time.perf_counter()
+    out = write_dataset(
+        scene,
+        Path(cfg.out),
+        seed=int(cfg.seed),
+        plot=bool(cfg.plot),
+        compress=bool(cfg.compress),
+        overwrite=bool(cfg.overwrite),
+    )
+    log.info(
+        "scene %s (seed %d) in %s after %.1f s",
+        scene["name"],
+        int(cfg.seed),
+        out,
+        time.perf_counter() - t0,
+    )
+    return out
+
+
+@hydra.main(version_base="1.3", config_path=config_dir(), config_name="sim")
+def _main(cfg: DictConfig) -> None:
+    try:
+        run(cfg)
+    except (FileExistsError, ValueError, KeyError) as e:
+        log.error("%s", e)
+        sys.exit(2)
+
+
+def main() -> None:
+    _main()
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,144 @@
+"""ULS on a simulated scene, split by condition: ``python -m nrio.sim.report scene=tunnel``.
+
+Hydra overrides as for ``nrio-sim`` (``scene=...``, ``seed=...``, ``scene.splits.test.count=2``),
+plus ``+split=val`` (default test) and ``+root=DIR`` (default: the simulator cache). The dataset
+is generated on first use (`ensure_dataset`). Per residual and per subset of frames (all,
+inside/outside the anchors' hull, normal / anchor-loss window / its 1-2 anchor moments) it prints
+the position RMSE of ULS and the RMS of the Cramér-Rao bound of the Gaussian part of the channel
+(sigma(d) at the true geometry): RMSE / CRLB shows how far bias, NLOS and multipath push ULS
+from the Gaussian ideal.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from nrio.baselines.uls import ULS
+from nrio.data.folder import read_split
+from nrio.evaluation.metrics import frame_errors
+from nrio.geometry.crlb import position_crlb
+from nrio.sim.generate import Simulator, ensure_dataset, load_scene_config
+from nrio.sim.labels import read_labels, read_range_labels, read_splits
+
+
+def _subsets(labels) -> dict[str, np.ndarray]:
+    inside = labels["inside_hull"].to_numpy()
+    missing = labels["missing_window"].to_numpy()
+    few = labels["few_anchors"].to_numpy()
+    return {
+        "all": np.ones(len(labels), dtype=bool),
+        "inside_hull": inside,
+        "outside_hull": ~inside,
+        "normal": ~missing,
+        "missing": missing & ~few,
+        "few_anchors": few,
+    }
+
+
+WELL_POSED = 10.0  # m: frames whose position CRLB exceeds this are unobservable in practice
+
+
+def uls_report(
+    scene,
+    seed: int = 0,
+    root: str | Path | None = None,
+    split: str = "test",
+    residuals: tuple[str, ...] = ("range", "squared"),
+) -> list[dict]:
+    """ULS position errors on a simulated split, pooled over its sequences, per subset.
+
+    Returns:
+        rows with ``residual``, ``subset``, ``frames``, ``valid`` (fraction of frames ULS
+        solved; the others carry the last solved pose), RMSE ``xy``, ``xyz``, ``z`` over all
+        frames, ``xyz_median``, RMSE ``xy_valid``, ``xyz_valid`` over the solved frames, and
+        ``crlb`` (RMS of the per-frame bound over the well-posed frames, bound < `WELL_POSED`;
+        xy for planar scenes, xyz otherwise) with ``ratio`` = ULS RMSE / crlb over the solved,
+        well-posed frames and ``well_posed`` (their fraction).
+    """
+    cfg = load_scene_config(scene)
+    ds = ensure_dataset(cfg, root=root, seed=seed)
+    names = read_splits(ds)[split]
+    seqs = read_split(ds, names)
+    labels = [read_labels(ds / n) for n in names]
+    sim = Simulator(cfg, seed)  # the true anchors and the channel's sigma(d)
+    crlb = []
+    for seq, n in zip(seqs, names, strict=True):
+        rl = read_range_labels(ds / n)
+        sigma = np.ones(seq.ranges.shape)
+        k, i, j = np.nonzero(seq.mask)
+        sigma[k, i, j] = sim.uwb.sigma_at(rl["true_range"].to_numpy())
+        crlb.append(
+            position_crlb(
+                sim.scene.anchors_w,
+                seq.tags_b,
+                seq.gt_at_steps(),
+                sigma,
+                seq.mask,
+                planar=seq.meta.planar,
+            ).numpy()
+        )
+    crlb = np.concatenate(crlb)
+    posed = crlb < WELL_POSED
+    subsets = {k: np.concatenate([_subsets(lab)[k] for lab in labels]) for k in _subsets(labels[0])}
+    rows = []
+    rms = lambda x: float(np.sqrt(np.mean(x**2))) if len(x) else float("nan")  # noqa: E731
+    for residual in residuals:
+        method = ULS(residual=residual)
+        errs, valid = [], []
+        for seq in seqs:
+            traj = method.estimate(seq)
+            errs.append(frame_errors(traj, seq))
+            valid.append(traj.valid)
+        err = {k: np.concatenate([e[k] for e in errs]) for k in ("xy", "xyz", "z")}
+        valid = np.concatenate(valid)
+        for name, sel in subsets.items():
+            if not sel.any() or (name != "all" and sel.all()):  # empty, or the same as all
+                continue
+            ok, good = sel & valid, sel & valid & posed
+            rows.append(
+                {
+                    "scene": cfg["name"],
+                    "residual": residual,
+                    "subset": name,
+                    "frames": int(sel.sum()),
+                    "valid": float(valid[sel].mean()),
+                    **{k: rms(err[k][sel]) for k in ("xy", "xyz", "z")},
+                    "xyz_median": float(np.median(err["xyz"][sel])),
+                    "xy_valid": rms(err["xy"][ok]),
+                    "xyz_valid": rms(err["xyz"][ok]),
+                    "crlb": rms(crlb[good]),
+                    "ratio": rms(err["xyz"][good]) / rms(crlb[good])
+                    if good.any()
+                    else float("nan"),
+                    "well_posed": float(posed[sel].mean()),
+                }
+            )
+    return rows
+
+
+def format_rows(rows: list[dict]) -> str:
+    """A fixed-width table of `uls_report` rows."""
+    return pd.DataFrame(rows).to_string(index=False, float_format=lambda x: f"{x:.3f}")
+
+
+def main(argv: list[str] | None = None) -> list[dict]:
+    from hydra import compose, initialize_config_dir
+
+    from nrio.config import config_dir
+
+    argv = sys.argv[1:] if argv is None else argv
+    with initialize_config_dir(config_dir=config_dir(), version_base="1.3"):
+        cfg = compose(config_name="sim", overrides=argv)
+    rows = uls_report(
+        cfg.scene, seed=int(cfg.seed), root=cfg.get("root"), split=str(cfg.get("split", "test"))
+    )
+    print(format_rows(rows))
+    return rows
+
+
+if __name__ == "__main__":
+    main()
