@@ -5,4 +5,5 @@ residual: squared    # squared (the paper's ||q-a||^2 - d^2) | range (||q-a|| - 
 robust: null         # null | huber | cauchy
 robust_scale: 0.1    # in the residual's units (m^2 for squared, m for range)
 max_dop: 100.0       # frames with a larger dilution of precision are flagged degenerate
+max_residual: 1.0    # m; frames whose RMS range residual is larger are flagged inconsistent
 dtype: float64

@@ -27,6 +27,7 @@ class ULS:
         robust: str | None = None,
         robust_scale: float = 0.1,
         max_dop: float = 100.0,
+        max_residual: float = 1.0,
         dtype: str = "float64",
     ):
         self.name = name
@@ -35,6 +36,7 @@ class ULS:
             robust=robust,
             robust_scale=robust_scale,
             max_dop=max_dop,
+            max_residual=max_residual,
             dtype=getattr(torch, dtype),
         )
 

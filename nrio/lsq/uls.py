@@ -29,7 +29,13 @@ from nrio.geometry.frames import principal_frame
 STATUS_OK = 0
 STATUS_TOO_FEW = 1  # fewer valid ranges than unknowns
 STATUS_DEGENERATE = 2  # geometry leaves the pose unobservable (dilution of precision too high)
-STATUS_NAMES = {STATUS_OK: "ok", STATUS_TOO_FEW: "too_few_ranges", STATUS_DEGENERATE: "degenerate"}
+STATUS_INCONSISTENT = 3  # the solution does not explain its ranges (diverged or outliers)
+STATUS_NAMES = {
+    STATUS_OK: "ok",
+    STATUS_TOO_FEW: "too_few_ranges",
+    STATUS_DEGENERATE: "degenerate",
+    STATUS_INCONSISTENT: "inconsistent",
+}
 RESIDUALS = ("squared", "range")
 ROBUST = (None, "huber", "cauchy")
 
@@ -345,15 +351,16 @@ def _linear_tag_positions(ranges, mask, anchors, tags_z=None):
     return torch.where(usable[..., None], q, torch.zeros_like(q)), usable
 
 
-def _linear_tag_positions_3d(ranges, mask, anchors, side, flat=0.05):
+def _linear_tag_positions_3d(ranges, mask, anchors, side, flat=0.1):
     """Per-tag 3-D multilateration in the anchors' principal frame.
 
-    When the anchors are nearly coplanar (spread along the normal < ``flat`` metres) the
+    When the anchors are nearly coplanar (spread along the normal below ``flat`` times the
+    second spread, e.g. anchors at about one height along a tunnel's walls) the
     out-of-plane coordinate is recovered from |q|^2 with the sign given by ``side``.
     """
     center, R, spread = principal_frame(anchors)
     a_f = (anchors - center) @ R  # anchors in the principal frame
-    if spread[2] >= flat:
+    if spread[2] >= flat * spread[1]:
         q_f, usable = _linear_tag_positions(ranges, mask, a_f)
     else:
         M = ranges.shape[1]
@@ -442,6 +449,7 @@ def solve_poses(
     tol: float = 1e-8,
     step_tol: float = 1e-5,
     max_dop: float = 100.0,
+    max_residual: float = 1.0,
     side: float = -1.0,
     dtype: torch.dtype = torch.float64,
     moments: bool = True,
@@ -462,6 +470,8 @@ def solve_poses(
         tol: a frame has converged when its relative cost decrease falls below this ...
         step_tol: ... or its largest update (metres, radians) falls below this.
         max_dop: frames whose dilution of precision exceeds this are flagged degenerate.
+        max_residual: frames whose RMS range residual ||q - a|| - d (m) at the solution exceeds
+            this are flagged inconsistent (a diverged solve or gross outliers).
         side: for coplanar anchors (6-DoF), the side of their plane on which the linear
             initialisation puts the tags: -1 below (the normal points up in W), +1 above.
             Ranges alone cannot tell the two mirror solutions apart.
@@ -531,6 +541,9 @@ def solve_poses(
             cost, lam, nu = cost[keep], lam[keep], nu[keep]
     dop = _dop(state, tags_b, anchors, w_mask)
     status = torch.full((T,), STATUS_OK, dtype=torch.int8)
+    r, _ = _residuals(state.tags_soa(tags_b)[0], anchors, ranges, "range", with_jacobian=False)
+    rms = ((r * r * w_mask).flatten(1).sum(-1) / n_ranges.clamp_min(1)).sqrt()
+    status[~(rms <= max_residual)] = STATUS_INCONSISTENT
     status[~(dop <= max_dop)] = STATUS_DEGENERATE
     status[n_ranges < P] = STATUS_TOO_FEW
     return LSResult(state.poses(), status, n_ranges, cost_out, dop, it)
