@@ -171,7 +171,11 @@ def _residuals(q: Tensor, anchors: Tensor, d: Tensor, residual: str, with_jacobi
 def _tag_blocks(dr_dq: Tensor, r: Tensor, w: Tensor) -> tuple[Tensor, Tensor]:
     """Per-tag sums over anchors: G = sum w dr/dq dr/dq^T [3,3,T,M], gq = sum w r dr/dq [3,T,M]."""
     Dw = dr_dq * w
-    G = torch.stack([torch.stack([(Dw[i] * dr_dq[j]).sum(-1) for j in range(3)]) for i in range(3)])
+    G = dr_dq.new_empty(3, 3, *r.shape[:2])
+    for i in range(3):
+        for j in range(i, 3):  # symmetric: 6 of the 9 sums
+            G[i, j] = (Dw[i] * dr_dq[j]).sum(-1)
+            G[j, i] = G[i, j]
     return G, (Dw * r).sum(-1)
 
 
