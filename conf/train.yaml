@@ -13,6 +13,7 @@ defaults:
   - experiment: indoor
   - method@baselines.uls: uls            # classical baselines run in the same table
   - method@baselines.uls_calib: uls_calib
+  - method@baselines.uls_knn: uls_knn
   - debug: null                          # debug=smoke: a tiny run (applied last)
 
 seed: 0

@@ -4,10 +4,15 @@
 defaults:
   - override /data: indoor
 windows:
-  window: 16
-  stride: 8
-  batch_size: 64
+  window: 32        # 0.32 s of 100 Hz steps per training window
+  stride: 16
+  batch_size: 32
+  val_window: 500   # 5 s validation windows: close to the online test, still batched
 trainer:
-  max_epochs: 8
+  max_epochs: 10
+module:
+  init_yaw_sigma_deg: 15.0   # start windows with heading errors so that the model learns to fix them
 model:
-  length_scale: 3.0
+  length_scale: 3.0          # metres: the anchors span ~7 m x 6 m
+  prior_residual: true       # per-measurement residual + direction at the prior (see fusion.py)
+  ls_rotation: true          # ULSG also sees the ULS heading (UG has no ULS input)

@@ -5,5 +5,6 @@ defaults:
 _target_: nrio.models.fusion.RangingOdometry
 name: ug
 use_ls: false          # ULSG: add the ULS x, y in N to the body node
+ls_rotation: false     # with use_ls: also the ULS orientation in N (not in the paper)
 prior_residual: false  # add (range predicted from the prior - measured range) to anchor nodes
 length_scale: 1.0      # metres per network length unit (set per scene by the experiment)

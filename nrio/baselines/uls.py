@@ -8,7 +8,7 @@ import torch
 from nrio.data.sequence import Sequence
 from nrio.data.trajectory import Trajectory, hold_last_valid
 from nrio.lsq.bias import PairBias
-from nrio.lsq.uls import solve_poses
+from nrio.lsq.uls import solve_sequence
 
 
 class ULS:
@@ -47,15 +47,7 @@ class ULS:
         return seq.ranges
 
     def estimate(self, seq: Sequence) -> Trajectory:
-        res = solve_poses(
-            torch.from_numpy(self.ranges_of(seq)),
-            torch.from_numpy(seq.mask),
-            torch.from_numpy(seq.anchors_w),
-            torch.from_numpy(seq.tags_b),
-            planar=seq.meta.planar,
-            height=seq.meta.height,
-            **self.solver_kw,
-        )
+        res = solve_sequence(seq, ranges=self.ranges_of(seq), **self.solver_kw)
         valid = res.valid.numpy()
         poses = hold_last_valid(res.poses.double().numpy(), valid)
         info = {

@@ -7,16 +7,13 @@ the Hydra run directory and prints a table.
 from __future__ import annotations
 
 import logging
-import sys
 from pathlib import Path
 
-import hydra
 import torch
-from hydra.core.hydra_config import HydraConfig
 from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 
-from nrio.config import config_dir
+from nrio.cli._hydra import hydra_entry
 from nrio.data.errors import DataFormatError
 from nrio.data.splits import load_splits
 from nrio.evaluation.report import print_table
@@ -48,18 +45,7 @@ def run(cfg: DictConfig, out_dir: Path) -> dict[str, float]:
     return metrics
 
 
-@hydra.main(version_base="1.3", config_path=config_dir(), config_name="eval")
-def _main(cfg: DictConfig) -> None:
-    out_dir = Path(HydraConfig.get().runtime.output_dir)
-    try:
-        run(cfg, out_dir)
-    except DataFormatError as e:
-        log.error("bad input data: %s", e)
-        sys.exit(2)
-
-
-def main() -> None:
-    _main()
+main = hydra_entry("eval", run, (DataFormatError,))
 
 
 if __name__ == "__main__":

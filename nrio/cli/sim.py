@@ -8,14 +8,12 @@ in the generic format plus the simulator's labels, and ``splits.yaml``, ``scene.
 from __future__ import annotations
 
 import logging
-import sys
 import time
 from pathlib import Path
 
-import hydra
 from omegaconf import DictConfig, OmegaConf
 
-from nrio.config import config_dir
+from nrio.cli._hydra import hydra_entry
 from nrio.sim.generate import write_dataset
 
 log = logging.getLogger("nrio.sim")
@@ -43,17 +41,7 @@ def run(cfg: DictConfig) -> Path:
     return out
 
 
-@hydra.main(version_base="1.3", config_path=config_dir(), config_name="sim")
-def _main(cfg: DictConfig) -> None:
-    try:
-        run(cfg)
-    except (FileExistsError, ValueError, KeyError) as e:
-        log.error("%s", e)
-        sys.exit(2)
-
-
-def main() -> None:
-    _main()
+main = hydra_entry("sim", lambda cfg, _run_dir: run(cfg), (FileExistsError, ValueError, KeyError))
 
 
 if __name__ == "__main__":

@@ -10,18 +10,15 @@ from __future__ import annotations
 import logging
 import os
 import subprocess
-import sys
 import time
 from pathlib import Path
 
-import hydra
 import lightning as L
 import torch
-from hydra.core.hydra_config import HydraConfig
 from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf, open_dict
 
-from nrio.config import config_dir
+from nrio.cli._hydra import hydra_entry
 from nrio.data.errors import DataFormatError
 from nrio.evaluation.report import print_table
 from nrio.evaluation.runner import evaluate_method, write_json
@@ -129,16 +126,22 @@ def run(cfg: DictConfig, run_dir: Path) -> dict[str, float]:
         out_dir=run_dir,
         warmup=False,
     )
-    methods = [name]
-    for bcfg in (cfg.get("baselines") or {}).values():
-        method = instantiate(bcfg)
-        if method.needs_training:
-            method.fit(dm.sequences["train"])
-        m, _ = evaluate_method(method, splits, out_dir=run_dir)
+    metrics[f"{name}/train/wall_s"] = time.perf_counter() - t_start
+    write_json(run_dir / "metrics.json", metrics)  # the model's figures are safe from here on
+    methods, failed = [name], []
+    for key, bcfg in (cfg.get("baselines") or {}).items():
+        try:
+            method = instantiate(bcfg)
+            if method.needs_training:
+                method.fit(dm.sequences["train"])
+            m, _ = evaluate_method(method, splits, out_dir=run_dir)
+        except Exception:  # a broken baseline must not cost the trained model's results
+            log.exception("baseline %s failed; its rows are missing from the table", key)
+            failed.append(key)
+            continue
         metrics.update(m)
         methods.append(method.name)
-    metrics[f"{name}/train/wall_s"] = time.perf_counter() - t_start
-    write_json(run_dir / "metrics.json", metrics)
+        write_json(run_dir / "metrics.json", metrics)
     print_table(metrics, methods, list(splits))
     if trainer.logger and hasattr(trainer.logger, "log_hyperparams"):
         hp = {
@@ -160,20 +163,14 @@ def run(cfg: DictConfig, run_dir: Path) -> dict[str, float]:
         f"{metrics[test_key]:.4f} m" if test_key in metrics else "n/a",
         run_dir,
     )
+    if failed:
+        raise RuntimeError(
+            f"baseline(s) {failed} failed (see the log); the model's metrics are in {run_dir}"
+        )
     return metrics
 
 
-@hydra.main(version_base="1.3", config_path=config_dir(), config_name="train")
-def _main(cfg: DictConfig) -> None:
-    try:
-        run(cfg, Path(HydraConfig.get().runtime.output_dir))
-    except DataFormatError as e:
-        log.error("bad input data: %s", e)
-        sys.exit(2)
-
-
-def main() -> None:
-    _main()
+main = hydra_entry("train", run, (DataFormatError,))
 
 
 if __name__ == "__main__":

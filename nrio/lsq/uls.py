@@ -567,3 +567,22 @@ def _dop(state, tags_b: Tensor, anchors: Tensor, w_mask: Tensor) -> Tensor:
     dop = Hinv.diagonal(dim1=-2, dim2=-1)[:, :n_pos].sum(-1).clamp_min(0).sqrt()
     bad = (info != 0) | ~torch.isfinite(dop) | (L.diagonal(dim1=-2, dim2=-1).amin(-1) < 1e-5)
     return torch.where(bad, torch.full_like(dop, float("inf")), dop)
+
+
+def solve_sequence(seq, ranges=None, **kw) -> LSResult:
+    """`solve_poses` on every step of a `Sequence` (numpy in), with its planar metadata.
+
+    Args:
+        seq: the sequence.
+        ranges: optional [T, M, A] ranges to use instead of ``seq.ranges`` (e.g. bias-corrected).
+        **kw: any other `solve_poses` argument.
+    """
+    return solve_poses(
+        torch.from_numpy(seq.ranges if ranges is None else ranges),
+        torch.from_numpy(seq.mask),
+        torch.from_numpy(seq.anchors_w),
+        torch.from_numpy(seq.tags_b),
+        planar=seq.meta.planar,
+        height=seq.meta.height,
+        **kw,
+    )

@@ -23,6 +23,7 @@ from nrio.geometry.nominal import points_n_to_w, points_w_to_n, rotations_w_to_n
 from nrio.geometry.rotations import rotmat_to_6d, yaw_of, yaw_rotmat
 from nrio.graphs.builder import build_graphs
 
+STEP_INPUTS = ("n_center", "n_rot", "ranges", "mask", "uls_pos_w", "uls_valid", "uls_R_w")
 ANCHOR_DIM, TAG_DIM, POSE_DIM = 4, 3, 9  # anchor (xyz in N, range), tag (xyz in B), pose (xyz, 6-D)
 
 
@@ -32,8 +33,11 @@ class RangingOdometry(nn.Module):
         `nrio.models.uwb_gat.UWBGraphNet`).
     name: the variant's name (ug, ulsg, ...), used for metric keys.
     use_ls: add the ULS x, y in N and its validity to the body node (ULSG).
-    prior_residual: add to each anchor node the range predicted from the prior minus the
-        measured one (an input the paper's network has to derive itself; off by default).
+    ls_rotation: with ``use_ls``, also add the ULS orientation in N (6-D); the paper gives the
+        network the ULS x, y only, which leaves the heading to drift on long online runs.
+    prior_residual: add to each anchor node the measured range minus the one predicted from
+        the prior, and the unit vector from the anchor to the prior's tag position (inputs the
+        paper's network has to derive itself; off in the paper-faithful configs).
     length_scale: metres per unit of the networks' length inputs and outputs (≈ the scene's
         radius), so that indoor and tunnel inputs have similar magnitudes.
     """
@@ -43,17 +47,19 @@ class RangingOdometry(nn.Module):
         graph_net: Callable[..., nn.Module],
         name: str = "ug",
         use_ls: bool = False,
+        ls_rotation: bool = False,
         prior_residual: bool = False,
         length_scale: float = 1.0,
     ):
         super().__init__()
         self.name = name
         self.use_ls = use_ls
+        self.ls_rotation = ls_rotation and use_ls
         self.prior_residual = prior_residual
         self.length_scale = float(length_scale)
-        body_dim = POSE_DIM + (3 if use_ls else 0)
+        body_dim = POSE_DIM + (3 if use_ls else 0) + (6 if self.ls_rotation else 0)
         self.graph_net = graph_net(
-            anchor_dim=ANCHOR_DIM + int(prior_residual), tag_dim=TAG_DIM, body_dim=body_dim
+            anchor_dim=ANCHOR_DIM + 4 * int(prior_residual), tag_dim=TAG_DIM, body_dim=body_dim
         )
 
     # ------------------------------------------------------------------------------ step
@@ -66,7 +72,8 @@ class RangingOdometry(nn.Module):
             p_w, R_w: [B, 3], [B, 3, 3] the prior pose in W.
             x: step inputs: ``anchors_w`` [B,A,3], ``tags_b`` [B,M,3], ``tag_valid`` [B,M],
                 ``n_center`` [B,3], ``n_rot`` [B,3,3], ``ranges``/``mask`` [B,M,A],
-                ``uls_pos_w`` [B,3], ``uls_valid`` [B], ``planar`` [B], ``height`` [B].
+                ``uls_pos_w`` [B,3], ``uls_R_w`` [B,3,3], ``uls_valid`` [B], ``planar`` [B],
+                ``height`` [B].
 
         Returns:
             the estimate in W (p_w [B,3], R_w [B,3,3]) and in N (p_n, R_n).
@@ -81,11 +88,17 @@ class RangingOdometry(nn.Module):
             uls_n = points_w_to_n(x["uls_pos_w"], c, Rn)
             valid = x["uls_valid"].to(p_n.dtype)[:, None]
             body += [uls_n[:, :2] / s * valid, valid]
+            if self.ls_rotation:
+                body.append(rotmat_to_6d(rotations_w_to_n(x["uls_R_w"], Rn)) * valid)
         extra = None
         if self.prior_residual:
+            # What one Gauss-Newton step would use: the range residual at the prior and the
+            # unit vector from the anchor to the prior's tag position, per measurement.
             tags_n = (R_n[:, None] @ x["tags_b"][..., None])[..., 0] + p_n[:, None]  # [B,M,3]
-            pred = (tags_n[:, :, None] - anchors_n[:, None]).norm(dim=-1)  # [B,M,A]
-            extra = ((x["ranges"] - pred) * x["mask"])[..., None] / s
+            diff = tags_n[:, :, None] - anchors_n[:, None]  # [B,M,A,3]
+            pred = diff.norm(dim=-1).clamp_min(1e-6)  # [B,M,A]
+            resid = ((x["ranges"] - pred) * x["mask"])[..., None] / s
+            extra = torch.cat([resid, diff / pred[..., None]], dim=-1)
         graph = build_graphs(
             anchors_n / s,
             x["ranges"] / s,
@@ -133,7 +146,7 @@ class RangingOdometry(nn.Module):
             if tbptt and k and k % tbptt == 0:
                 p, R = p.detach(), R.detach()
             x = dict(static)
-            for key in ("n_center", "n_rot", "ranges", "mask", "uls_pos_w", "uls_valid"):
+            for key in STEP_INPUTS:
                 x[key] = batch[key][:, k]
             p, R, p_n, R_n = self.step(p, R, x)
             for key, v in zip(("p_w", "R_w", "p_n", "R_n"), (p, R, p_n, R_n), strict=True):

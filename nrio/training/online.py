@@ -12,10 +12,8 @@ import torch
 from nrio.data.sequence import Sequence
 from nrio.data.trajectory import Trajectory
 from nrio.geometry.rotations import pr_to_poses
-from nrio.models.fusion import RangingOdometry
+from nrio.models.fusion import STEP_INPUTS, RangingOdometry
 from nrio.training.prepare import STATIC_KEYS, first_valid_uls, prepare_sequence
-
-STEP_INPUTS = ("n_center", "n_rot", "ranges", "mask", "uls_pos_w", "uls_valid")
 
 
 @torch.no_grad()

@@ -8,7 +8,7 @@ from torch import Tensor
 
 from nrio.data.sequence import Sequence
 from nrio.geometry.nominal import nominal_frames
-from nrio.lsq.uls import solve_poses
+from nrio.lsq.uls import solve_sequence
 
 STEP_KEYS = ("n_center", "n_rot", "ranges", "mask", "uls_pos_w", "uls_valid", "gt_p_w", "gt_R_w")
 STATIC_KEYS = ("anchors_w", "tags_b", "tag_valid", "planar", "height")
@@ -28,15 +28,7 @@ def prepare_sequence(
     uls = dict(uls or {})
     in_range = seq.mask.any(axis=1)  # [T, A]
     center, rot = nominal_frames(seq.anchors_w, in_range)
-    res = solve_poses(
-        torch.from_numpy(seq.ranges),
-        torch.from_numpy(seq.mask),
-        torch.from_numpy(seq.anchors_w),
-        torch.from_numpy(seq.tags_b),
-        planar=seq.meta.planar,
-        height=seq.meta.height,
-        **uls,
-    )
+    res = solve_sequence(seq, **uls)
     out = {
         "n_center": torch.from_numpy(center),
         "n_rot": torch.from_numpy(rot),

@@ -13,19 +13,17 @@ from nrio.baselines.uls import ULS, ULSCalib
 from nrio.data.synthetic import make_sequence
 from nrio.geometry.poses import quat_to_yaw, tag_positions_w
 from nrio.lsq.reference import solve_frame_scipy
-from nrio.lsq.uls import STATUS_DEGENERATE, STATUS_OK, STATUS_TOO_FEW, solve_poses
+from nrio.lsq.uls import (
+    STATUS_DEGENERATE,
+    STATUS_OK,
+    STATUS_TOO_FEW,
+    solve_poses,
+    solve_sequence,
+)
 
 
 def _solve(seq, **kw):
-    return solve_poses(
-        torch.from_numpy(seq.ranges),
-        torch.from_numpy(seq.mask),
-        torch.from_numpy(seq.anchors_w),
-        torch.from_numpy(seq.tags_b),
-        planar=seq.meta.planar,
-        height=seq.meta.height,
-        **kw,
-    )
+    return solve_sequence(seq, **kw)
 
 
 def _rot_err_deg(q1, q2):

@@ -26,6 +26,7 @@ def _inputs(B=3, M=2, A=5, seed=0, p_mask=0.8):
         "mask": mask,
         "uls_pos_w": torch.randn(B, 3, generator=g),
         "uls_valid": torch.ones(B, dtype=torch.bool),
+        "uls_R_w": roma.random_rotmat(B),
         "planar": torch.zeros(B, dtype=torch.bool),
         "height": torch.zeros(B),
     }
@@ -82,11 +83,11 @@ def test_step_cases(case, use_ls):
 
 
 def test_gradients_finite_through_a_rollout():
-    model = _model(True, prior_residual=True)
+    model = _model(True, prior_residual=True, ls_rotation=True)
     B, K = 2, 5
     steps = [_inputs(B=B, seed=k) for k in range(K)]
     batch = {k: steps[0][k] for k in ("anchors_w", "tags_b", "tag_valid", "planar", "height")}
-    for key in ("n_center", "n_rot", "ranges", "mask", "uls_pos_w", "uls_valid"):
+    for key in ("n_center", "n_rot", "ranges", "mask", "uls_pos_w", "uls_valid", "uls_R_w"):
         batch[key] = torch.stack([s[key] for s in steps], 1)
     batch["mask"][:, 2] = False  # a step without ranges in the middle
     batch["ranges"] = batch["ranges"] * batch["mask"]
