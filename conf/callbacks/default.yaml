@@ -9,3 +9,8 @@ checkpoint:
 lr_monitor:
   _target_: lightning.pytorch.callbacks.LearningRateMonitor
   logging_interval: epoch
+progress:
+  _target_: lightning.pytorch.callbacks.TQDMProgressBar   # behaves in log files (Rich does not)
+  refresh_rate: 10
+summary:
+  _target_: nrio.training.callbacks.EpochSummary
