@@ -14,6 +14,7 @@ import time
 from pathlib import Path
 
 import lightning as L
+from lightning.pytorch.callbacks import ProgressBar
 import torch
 from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf, open_dict
@@ -80,6 +81,8 @@ def build(cfg: DictConfig):
     )
     logger = instantiate(cfg.logger) if cfg.get("logger") and "_target_" in cfg.logger else False
     callbacks = [instantiate(c) for c in (cfg.get("callbacks") or {}).values() if "_target_" in c]
+    if not cfg.trainer.get("enable_progress_bar", True):
+        callbacks = [c for c in callbacks if not isinstance(c, ProgressBar)]
     trainer = instantiate(
         cfg.trainer, logger=logger, callbacks=callbacks, default_root_dir=cfg.paths.run_dir
     )
