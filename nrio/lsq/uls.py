@@ -67,6 +67,16 @@ class LSResult:
         return self.status == STATUS_OK
 
 
+def check_options(residual: str, robust: str | None, planar: bool, height: float | None) -> None:
+    """Raise ValueError, naming the option, for an unknown residual or robust loss."""
+    if residual not in RESIDUALS:
+        raise ValueError(f"unknown residual {residual!r}; choose one of {RESIDUALS}")
+    if robust not in ROBUST:
+        raise ValueError(f"unknown robust loss {robust!r}; choose one of {ROBUST}")
+    if planar and height is None:
+        raise ValueError("planar solving needs the body height")
+
+
 # ------------------------------------------------------------------------- parameterisation
 class _Pose6:
     """State: position p [T,3] and rotation R [T,3,3]; update [dp, dtheta] (right perturbation)."""
@@ -484,12 +494,7 @@ def solve_poses(
         dtype: compute precision; float32 is about twice as fast and still sub-millimetre
             on ranges of tens of metres.
     """
-    if residual not in RESIDUALS:
-        raise ValueError(f"unknown residual {residual!r}; choose one of {RESIDUALS}")
-    if robust not in ROBUST:
-        raise ValueError(f"unknown robust loss {robust!r}; choose one of {ROBUST}")
-    if planar and height is None:
-        raise ValueError("planar solving needs the body height")
+    check_options(residual, robust, planar, height)
     ranges, anchors, tags_b = (x.to(dtype) for x in (ranges, anchors_w, tags_b))
     mask = mask.bool() & torch.isfinite(ranges) & (ranges > 0)
     ranges = torch.where(mask, ranges, torch.zeros_like(ranges))

@@ -11,7 +11,7 @@ from hydra import compose, initialize_config_dir
 from hydra.utils import instantiate
 from scipy.spatial.transform import Rotation
 
-from nrio.baselines.knn import PoseBiasMap, ULSKnn, _FrameSolver
+from nrio.baselines.knn import PoseBiasMap, ULSKnn
 from nrio.baselines.uls import ULSCalib
 from nrio.cli.eval import run
 from nrio.config import config_dir
@@ -19,6 +19,7 @@ from nrio.data.folder import write_sequence
 from nrio.data.synthetic import make_sequence
 from nrio.evaluation.metrics import frame_errors
 from nrio.geometry.poses import quat_to_yaw, tag_positions_w, yaw_to_quat
+from nrio.lsq.frame import FrameSolver
 from nrio.lsq.uls import STATUS_DEGENERATE, STATUS_TOO_FEW, solve_poses
 
 
@@ -252,7 +253,7 @@ def test_frame_solver_matches_solve_poses(planar, residual, robust, scale):
         init=torch.from_numpy(init),
         **kw,
     )
-    solver = _FrameSolver(
+    solver = FrameSolver(
         seq.anchors_w, seq.tags_b, planar=planar, height=seq.meta.height, max_dop=100.0, **kw
     )
     for k in range(len(seq)):

@@ -225,3 +225,27 @@ def test_moment_path_equals_anchor_by_anchor(planar):
     np.testing.assert_allclose(a.poses.numpy(), b.poses.numpy(), atol=1e-6)
     np.testing.assert_allclose(a.cost.numpy(), b.cost.numpy(), rtol=1e-6, atol=1e-9)
     assert torch.equal(a.status, b.status)
+
+
+def test_ranges_no_pose_explains_are_flagged_inconsistent():
+    from nrio.lsq.frame import FrameSolver
+    from nrio.lsq.uls import STATUS_INCONSISTENT
+
+    seq = make_sequence(T=6, planar=False)
+    ranges = seq.ranges.copy()
+    ranges[2, :, :3] += 6.0  # half the anchors 6 m too far: no pose fits these ranges
+    seq = dataclasses.replace(seq, ranges=ranges)
+    res = _solve(seq, residual="range")
+    assert res.status[2] == STATUS_INCONSISTENT and (res.status[[0, 1, 3]] == STATUS_OK).all()
+    solver = FrameSolver(
+        seq.anchors_w,
+        seq.tags_b,
+        planar=False,
+        height=None,
+        residual="range",
+        robust=None,
+        robust_scale=0.1,
+        max_dop=100.0,
+    )
+    assert solver.solve(seq.ranges[2], seq.mask[2], seq.gt[2])[1] == STATUS_INCONSISTENT
+    assert solver.solve(seq.ranges[1], seq.mask[1], seq.gt[1])[1] == STATUS_OK

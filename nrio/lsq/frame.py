@@ -1,0 +1,242 @@
+"""One-frame least squares in numpy: the online counterpart of `nrio.lsq.uls.solve_poses`.
+
+`solve_poses` is built for many frames at once; on a single frame torch's per-call overhead
+dominates (about 5 ms a call). Online methods that solve one step at a time from the previous
+estimate (ULS-kNN, a streaming localizer) use `FrameSolver`: the same parameterisation (planar
+x, y, yaw at a known height, or position + rotation updated on the right by a rotation vector),
+residuals, robust losses, Nielsen damping, stopping rules and status flags, checked against
+`solve_poses` in tests/baselines/test_knn.py.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from nrio.geometry.poses import quat_to_yaw
+from nrio.lsq.uls import (
+    STATUS_DEGENERATE,
+    STATUS_INCONSISTENT,
+    STATUS_OK,
+    STATUS_TOO_FEW,
+    check_options,
+)
+
+
+def _skew(v: np.ndarray) -> np.ndarray:
+    out = np.zeros((*v.shape[:-1], 3, 3))
+    out[..., 0, 1], out[..., 0, 2] = -v[..., 2], v[..., 1]
+    out[..., 1, 0], out[..., 1, 2] = v[..., 2], -v[..., 0]
+    out[..., 2, 0], out[..., 2, 1] = -v[..., 1], v[..., 0]
+    return out
+
+
+def _rotvec_to_matrix(w: np.ndarray) -> np.ndarray:
+    th = math.sqrt(float(w @ w))
+    K = _skew(w)
+    if th < 1e-8:
+        return np.eye(3) + K + 0.5 * K @ K
+    return np.eye(3) + (math.sin(th) / th) * K + ((1 - math.cos(th)) / th**2) * (K @ K)
+
+
+def _quat_to_matrix(q: np.ndarray) -> np.ndarray:
+    x, y, z, w = q / np.linalg.norm(q)
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
+def _matrix_to_quat(R: np.ndarray) -> np.ndarray:
+    tr = R[0, 0] + R[1, 1] + R[2, 2]
+    if tr > 0:
+        s = 2 * math.sqrt(tr + 1)
+        q = [(R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s, s / 4]
+    elif R[0, 0] > R[1, 1] and R[0, 0] > R[2, 2]:
+        s = 2 * math.sqrt(1 + R[0, 0] - R[1, 1] - R[2, 2])
+        q = [s / 4, (R[0, 1] + R[1, 0]) / s, (R[0, 2] + R[2, 0]) / s, (R[2, 1] - R[1, 2]) / s]
+    elif R[1, 1] > R[2, 2]:
+        s = 2 * math.sqrt(1 + R[1, 1] - R[0, 0] - R[2, 2])
+        q = [(R[0, 1] + R[1, 0]) / s, s / 4, (R[1, 2] + R[2, 1]) / s, (R[0, 2] - R[2, 0]) / s]
+    else:
+        s = 2 * math.sqrt(1 + R[2, 2] - R[0, 0] - R[1, 1])
+        q = [(R[0, 2] + R[2, 0]) / s, (R[1, 2] + R[2, 1]) / s, s / 4, (R[1, 0] - R[0, 1]) / s]
+    q = np.array(q)
+    return q / np.linalg.norm(q)
+
+
+class FrameSolver:
+    """Levenberg-Marquardt on one frame, mirroring `nrio.lsq.uls.solve_poses` in numpy.
+
+    Planar state: x, y, yaw at ``height``; 6-DoF: position and rotation matrix, updated on the
+    right by a rotation vector. Returns the pose [7], the status, the number of ranges and
+    the position dilution of precision, with the same flags as `solve_poses`.
+    """
+
+    def __init__(
+        self,
+        anchors_w: np.ndarray,
+        tags_b: np.ndarray,
+        *,
+        planar: bool,
+        height: float | None,
+        residual: str,
+        robust: str | None,
+        robust_scale: float,
+        max_dop: float,
+        max_residual: float = 1.0,
+        max_iters: int = 30,
+        tol: float = 1e-8,
+        step_tol: float = 1e-5,
+    ):
+        check_options(residual, robust, planar, height)
+        self.max_residual = max_residual
+        self.anchors, self.tags = anchors_w, tags_b
+        self.planar, self.height = planar, height
+        self.residual, self.robust, self.scale = residual, robust, robust_scale
+        self.max_dop, self.max_iters, self.tol, self.step_tol = max_dop, max_iters, tol, step_tol
+        self.dof = 3 if planar else 6
+        self.tags_skew = _skew(tags_b)  # [M,3,3]
+        self._J0 = np.zeros((len(tags_b), 3, self.dof))
+        self._J0[:, 0, 0] = self._J0[:, 1, 1] = 1.0
+        if not planar:
+            self._J0[:, 2, 2] = 1.0
+        self._zeros = np.zeros((len(tags_b), len(anchors_w)))
+
+    # state <-> pose
+    def to_state(self, pose: np.ndarray):
+        if self.planar:
+            return np.array([pose[0], pose[1], float(quat_to_yaw(pose[3:7]))])
+        return (pose[:3].copy(), _quat_to_matrix(pose[3:7]))
+
+    def to_pose(self, st) -> np.ndarray:
+        if self.planar:
+            h = 0.5 * st[2]
+            return np.array([st[0], st[1], self.height, 0.0, 0.0, math.sin(h), math.cos(h)])
+        return np.concatenate([st[0], _matrix_to_quat(st[1])])
+
+    def _step(self, st, dx):
+        if self.planar:
+            return st + dx
+        return (st[0] + dx[:3], st[1] @ _rotvec_to_matrix(dx[3:]))
+
+    def _tags(self, st, jac: bool = True):
+        """Tag positions q [M,3] in W and (if ``jac``) dq/dx [M,3,P]."""
+        if self.planar:
+            c, s = math.cos(st[2]), math.sin(st[2])
+            R = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+            q = self.tags @ R.T + np.array([st[0], st[1], self.height])
+            if not jac:
+                return q, None
+            J = self._J0.copy()
+            J[:, :, 2] = self.tags @ np.array([[-s, -c, 0.0], [c, -s, 0.0], [0.0, 0.0, 0.0]]).T
+            return q, J
+        p, R = st
+        q = self.tags @ R.T + p
+        if not jac:
+            return q, None
+        J = self._J0.copy()
+        J[:, :, 3:] = -R @ self.tags_skew  # d(R exp(w) t)/dw = -R [t]x
+        return q, J
+
+    def _residuals(self, st, d, jac: bool, residual: str | None = None):
+        """Residuals r [M*A] (all pairs; the caller weights the unmeasured ones by 0)."""
+        q, Jq = self._tags(st, jac)
+        diff = q[:, None, :] - self.anchors[None]  # [M,A,3]
+        dist2 = (diff * diff).sum(-1)
+        if (residual or self.residual) == "squared":
+            r = dist2 - d * d
+            drdq = 2.0 * diff if jac else None
+        else:
+            dist = np.sqrt(np.maximum(dist2, 1e-18))
+            r = dist - d
+            drdq = diff / dist[..., None] if jac else None
+        if not jac:
+            return r.reshape(-1), None
+        return r.reshape(-1), (drdq @ Jq).reshape(-1, self.dof)  # [M*A,P]
+
+    def _robust(self, r):
+        if self.robust is None:
+            return None, r * r
+        a = np.abs(r) / self.scale
+        if self.robust == "huber":
+            w = np.where(a <= 1, 1.0, 1.0 / np.maximum(a, 1e-12))
+            rho = np.where(a <= 1, r * r, self.scale**2 * (2 * a - 1))
+        else:
+            w = 1.0 / (1.0 + a * a)
+            rho = self.scale**2 * np.log1p(a * a)
+        return w, rho
+
+    def _cost(self, st, d, wm) -> float:
+        r, _ = self._residuals(st, d, jac=False)
+        return float(self._robust(r)[1] @ wm)
+
+    def dop(self, st, wm) -> float:
+        """sqrt(tr((J^T J)^-1)) over the position of the range residual (inf if singular)."""
+        _, J = self._residuals(st, self._zeros, jac=True, residual="range")
+        H = (J * wm[:, None]).T @ J
+        s = 1.0 / np.sqrt(np.maximum(H.diagonal(), 1e-30))
+        Hs = H * s[:, None] * s[None, :] + 1e-12 * np.eye(self.dof)
+        try:
+            L = np.linalg.cholesky(Hs)
+        except np.linalg.LinAlgError:
+            return math.inf
+        if L.diagonal().min() < 1e-5:
+            return math.inf
+        Linv = np.linalg.inv(L)
+        Hinv = (Linv.T @ Linv) * s[:, None] * s[None, :]
+        n_pos = 2 if self.planar else 3
+        dop = math.sqrt(max(float(np.trace(Hinv[:n_pos, :n_pos])), 0.0))
+        return dop if math.isfinite(dop) else math.inf
+
+    def solve(self, ranges: np.ndarray, mask: np.ndarray, init: np.ndarray):
+        """One frame: ranges, mask [M, A], initial pose [7] -> (pose [7], status, n, dop)."""
+        n = int(mask.sum())
+        st = self.to_state(init)
+        if n < self.dof:
+            return self.to_pose(st), STATUS_TOO_FEW, n, math.inf
+        d = np.where(mask, ranges, 0.0)
+        wm = mask.reshape(-1).astype(float)
+        cost = self._cost(st, d, wm)
+        lam, nu = 1e-3, 2.0
+        diag_idx = np.arange(self.dof)
+        for _ in range(self.max_iters):
+            r, J = self._residuals(st, d, jac=True)
+            w = self._robust(r)[0]
+            w = wm if w is None else w * wm
+            Jw = J * w[:, None]
+            H, g = Jw.T @ J, Jw.T @ r
+            A = H.copy()
+            A[diag_idx, diag_idx] += lam * np.maximum(H.diagonal(), 1e-12) + 1e-12
+            try:
+                dx = np.linalg.solve(A, -g)
+            except np.linalg.LinAlgError:
+                break
+            cand = self._step(st, dx)
+            cost2 = self._cost(cand, d, wm)
+            better = math.isfinite(cost2) and cost2 < cost
+            rel = (cost - cost2) / max(cost, 1e-30)
+            predicted = -(2 * float(g @ dx) + float(dx @ H @ dx))
+            rho = (cost - cost2) / max(predicted, 1e-300)
+            if better:
+                st, cost = cand, cost2
+                lam = lam * max(1 - (2 * rho - 1) ** 3, 1 / 3)
+                nu = 2.0
+            else:
+                lam, nu = lam * nu, nu * 2
+            lam = min(max(lam, 1e-12), 1e9)
+            if np.abs(dx).max() < self.step_tol or (better and rel < self.tol) or lam >= 1e9:
+                break
+        dop = self.dop(st, wm)
+        r, _ = self._residuals(st, d, jac=False, residual="range")
+        rms = math.sqrt(float((r * r) @ wm) / max(n, 1))
+        status = STATUS_OK
+        if not rms <= self.max_residual:
+            status = STATUS_INCONSISTENT
+        if not dop <= self.max_dop:
+            status = STATUS_DEGENERATE
+        return self.to_pose(st), status, n, dop
