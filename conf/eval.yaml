@@ -14,4 +14,5 @@ hydra:
     dir: multirun/eval/${now:%Y-%m-%d_%H-%M-%S-%f}
     subdir: ${hydra.job.override_dirname}
   job:
+    name: eval        # the run log is eval.log
     chdir: false

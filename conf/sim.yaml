@@ -18,4 +18,5 @@ hydra:
     dir: multirun/sim/${now:%Y-%m-%d_%H-%M-%S-%f}
     subdir: ${hydra.job.override_dirname}
   job:
+    name: sim        # the run log is sim.log
     chdir: false

@@ -47,4 +47,5 @@ hydra:
     dir: multirun/train/${now:%Y-%m-%d_%H-%M-%S}
     subdir: ${hydra.job.override_dirname}
   job:
+    name: train        # the run log is train.log
     chdir: false

@@ -32,7 +32,8 @@ class RangingOdometry(nn.Module):
     graph_net: a callable (anchor_dim, tag_dim, body_dim) -> nn.Module (a Hydra partial of
         `nrio.models.uwb_gat.UWBGraphNet`).
     name: the variant's name (ug, ulsg, ...), used for metric keys.
-    use_ls: add the ULS x, y in N and its validity to the body node (ULSG).
+    use_ls: add the ULS x, y in N, its offset from the prior and its validity to the body node
+        (ULSG).
     ls_rotation: with ``use_ls``, also add the ULS orientation in N (6-D); the paper gives the
         network the ULS x, y only, which leaves the heading to drift on long online runs.
     prior_residual: add to each anchor node the measured range minus the one predicted from
@@ -40,6 +41,9 @@ class RangingOdometry(nn.Module):
         paper's network has to derive itself; off in the paper-faithful configs).
     length_scale: metres per unit of the networks' length inputs and outputs (≈ the scene's
         radius), so that indoor and tunnel inputs have similar magnitudes.
+    residual_scale: metres per unit of the small error-like inputs (range residuals at the
+        prior, ULS minus prior): centimetre signals would otherwise reach the network as ~0.01
+        next to inputs of ~1, and training can stall for epochs before it uses them.
     """
 
     def __init__(
@@ -50,6 +54,7 @@ class RangingOdometry(nn.Module):
         ls_rotation: bool = False,
         prior_residual: bool = False,
         length_scale: float = 1.0,
+        residual_scale: float = 0.1,
     ):
         super().__init__()
         self.name = name
@@ -57,7 +62,8 @@ class RangingOdometry(nn.Module):
         self.ls_rotation = ls_rotation and use_ls
         self.prior_residual = prior_residual
         self.length_scale = float(length_scale)
-        body_dim = POSE_DIM + (3 if use_ls else 0) + (6 if self.ls_rotation else 0)
+        self.residual_scale = float(residual_scale)
+        body_dim = POSE_DIM + (5 if use_ls else 0) + (6 if self.ls_rotation else 0)
         self.graph_net = graph_net(
             anchor_dim=ANCHOR_DIM + 4 * int(prior_residual), tag_dim=TAG_DIM, body_dim=body_dim
         )
@@ -87,7 +93,12 @@ class RangingOdometry(nn.Module):
         if self.use_ls:
             uls_n = points_w_to_n(x["uls_pos_w"], c, Rn)
             valid = x["uls_valid"].to(p_n.dtype)[:, None]
-            body += [uls_n[:, :2] / s * valid, valid]
+            # ULSG: the ULS x, y in N, and how far the prior is from it (in residual units)
+            body += [
+                uls_n[:, :2] / s * valid,
+                (uls_n[:, :2] - p_n[:, :2]).clamp(-1.0, 1.0) / self.residual_scale * valid,
+                valid,
+            ]
             if self.ls_rotation:
                 body.append(rotmat_to_6d(rotations_w_to_n(x["uls_R_w"], Rn)) * valid)
         extra = None
@@ -97,7 +108,8 @@ class RangingOdometry(nn.Module):
             tags_n = (R_n[:, None] @ x["tags_b"][..., None])[..., 0] + p_n[:, None]  # [B,M,3]
             diff = tags_n[:, :, None] - anchors_n[:, None]  # [B,M,A,3]
             pred = diff.norm(dim=-1).clamp_min(1e-6)  # [B,M,A]
-            resid = ((x["ranges"] - pred) * x["mask"])[..., None] / s
+            resid = ((x["ranges"] - pred) * x["mask"]).clamp(-1.0, 1.0)[..., None]
+            resid = resid / self.residual_scale
             extra = torch.cat([resid, diff / pred[..., None]], dim=-1)
         graph = build_graphs(
             anchors_n / s,
