@@ -85,6 +85,8 @@ class RangingOdometry(nn.Module):
             the estimate in W (p_w [B,3], R_w [B,3,3]) and in N (p_n, R_n).
         """
         s = self.length_scale
+        # Unmeasured entries may hold anything (NaN included): they must never reach a network.
+        x = dict(x, ranges=torch.where(x["mask"], x["ranges"], torch.zeros_like(x["ranges"])))
         c, Rn = x["n_center"], x["n_rot"]
         p_n = points_w_to_n(p_w, c, Rn)  # [B,3]
         R_n = rotations_w_to_n(R_w, Rn)  # [B,3,3]

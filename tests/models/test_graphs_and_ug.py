@@ -121,3 +121,30 @@ def test_untrained_model_returns_its_prior():
 def test_bad_width_rejected():
     with pytest.raises(ValueError, match="multiple"):
         UWBGraphNet(4, 3, 9, hidden=10, heads=4)
+
+
+def test_nan_in_one_item_leaves_the_others_bit_identical():
+    """No normalisation or message crosses graphs: a NaN range in item 0 cannot touch item 1."""
+    model = _model(True, prior_residual=True, ls_rotation=True)
+    x = _inputs(B=3, M=2, A=5, p_mask=1.0)
+    p0, R0 = torch.randn(3, 3), roma.random_rotmat(3)
+    ref = model.step(p0, R0, x)
+    bad = dict(x, ranges=x["ranges"].clone())
+    bad["ranges"][0, 1, 2] = float("nan")
+    out = model.step(p0, R0, bad)
+    for a, b in zip(ref, out, strict=True):
+        assert torch.equal(a[1:], b[1:])
+    assert not torch.isfinite(out[0][0]).all()  # the corrupted item itself is not hidden
+
+
+def test_values_behind_the_mask_are_never_read():
+    model = _model(True, prior_residual=True)
+    x = _inputs(B=2, p_mask=0.6)
+    p0, R0 = torch.randn(2, 3), roma.random_rotmat(2)
+    ref = model.step(p0, R0, x)
+    junk = dict(
+        x, ranges=torch.where(x["mask"], x["ranges"], torch.full_like(x["ranges"], float("nan")))
+    )
+    out = model.step(p0, R0, junk)
+    for a, b in zip(ref, out, strict=True):
+        assert torch.equal(a, b)
