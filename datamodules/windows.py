@@ -11,19 +11,7 @@ from torch import Tensor
 from torch.utils.data import DataLoader, Dataset
 
 from nrio.data.splits import load_splits
-from nrio.training.prepare import STATIC_KEYS, prepare_sequence
-
-WINDOW_STEP_KEYS = (
-    "n_center",
-    "n_rot",
-    "ranges",
-    "mask",
-    "uls_pos_w",
-    "uls_valid",
-    "uls_R_w",
-    "gt_p_w",
-    "gt_R_w",
-)
+from nrio.training.prepare import STATIC_KEYS, STEP_KEYS, prepare_sequence
 
 
 class WindowDataset(Dataset):
@@ -46,7 +34,7 @@ class WindowDataset(Dataset):
     def __getitem__(self, i: int) -> dict[str, Tensor]:
         seq, s = self.index[i]
         p = self.prepared[seq]
-        item = {k: p[k][s : s + self.length] for k in WINDOW_STEP_KEYS if k in p}
+        item = {k: p[k][s : s + self.length] for k in STEP_KEYS if k in p}
         item.update({k: p[k] for k in STATIC_KEYS})
         item["seq_index"] = torch.tensor(seq)
         item["start"] = torch.tensor(s)

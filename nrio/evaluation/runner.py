@@ -18,6 +18,7 @@ from nrio.data.sequence import Sequence
 from nrio.data.trajectory import Trajectory
 from nrio.evaluation.metrics import concat_errors, frame_errors, summarize
 from nrio.evaluation.tum import write_tum
+from nrio.geometry.poses import interpolate_poses
 
 
 def safe_name(name: str) -> str:
@@ -63,8 +64,6 @@ def evaluate_method(
                 base = Path(out_dir) / "trajectories" / name / split
                 write_tum(base / f"{safe_name(seq.name)}.tum", traj.t, traj.poses)
                 if seq.has_gt:
-                    from nrio.geometry.poses import interpolate_poses
-
                     write_tum(
                         base / f"{safe_name(seq.name)}.gt.tum",
                         traj.t,

@@ -65,6 +65,17 @@ def _initial_choice(cands: list[np.ndarray]) -> np.ndarray:
     return max(cands, key=key)
 
 
+def principal_axes(
+    points: np.ndarray, eps: float = 0.05
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Centroid [3], axes R [3, 3] (columns; the first-frame convention: e3 up, e1 toward +x_W)
+    and spreads [3] (decreasing) of a point set; W's axes when the points coincide."""
+    points = np.asarray(points, dtype=np.float64)
+    axes, spreads = _pca_axes(points, eps)
+    R = np.eye(3) if axes is None else _initial_choice(_candidates(axes, swap=False))
+    return points.mean(0), R, spreads
+
+
 def nominal_frames(
     anchors_w: np.ndarray, in_range: np.ndarray, eps: float = 0.05, order_tol: float = 0.1
 ) -> tuple[np.ndarray, np.ndarray]:

@@ -24,7 +24,7 @@ import roma
 import torch
 from torch import Tensor
 
-from nrio.geometry.frames import principal_frame
+from nrio.geometry.nominal import principal_axes
 
 STATUS_OK = 0
 STATUS_TOO_FEW = 1  # fewer valid ranges than unknowns
@@ -336,7 +336,8 @@ def _linear_tag_positions(ranges, mask, anchors, tags_z=None):
     """Per-tag linear multilateration.
 
     With ``tags_z`` [M] (planar), unknowns (qx, qy, |q_xy|^2); otherwise (qx, qy, qz, |q|^2).
-    Returns q [T,M,3] and per-tag usability [T,M].
+    Returns q [T,M,3], per-tag usability [T,M] and the solved squared norm [T,M] (the last
+    unknown).
     """
     w = mask.to(ranges.dtype)  # [T,M,A]
     if tags_z is not None:
@@ -362,7 +363,7 @@ def _linear_tag_positions(ranges, mask, anchors, tags_z=None):
         q = torch.cat([sol[..., :2], tags_z[None, :, None].expand(*sol.shape[:2], 1)], dim=-1)
     else:
         q = sol[..., :3]
-    return torch.where(usable[..., None], q, torch.zeros_like(q)), usable
+    return torch.where(usable[..., None], q, torch.zeros_like(q)), usable, sol[..., -1]
 
 
 def _linear_tag_positions_3d(ranges, mask, anchors, side, flat=0.1):
@@ -372,27 +373,17 @@ def _linear_tag_positions_3d(ranges, mask, anchors, side, flat=0.1):
     second spread, e.g. anchors at about one height along a tunnel's walls) the
     out-of-plane coordinate is recovered from |q|^2 with the sign given by ``side``.
     """
-    center, R, spread = principal_frame(anchors)
+    center, R, spread = (torch.from_numpy(v).to(anchors) for v in principal_axes(anchors.numpy()))
     a_f = (anchors - center) @ R  # anchors in the principal frame
     if spread[2] >= flat * spread[1]:
-        q_f, usable = _linear_tag_positions(ranges, mask, a_f)
+        q_f, usable, _ = _linear_tag_positions(ranges, mask, a_f)
     else:
-        M = ranges.shape[1]
-        zeros = torch.zeros(M, dtype=ranges.dtype)
-        q_f, usable = _linear_tag_positions(ranges, mask, a_f, tags_z=zeros)
-        # Unknown s = |q_xy|^2 + h^2 was solved in place of |q_xy|^2: recover h.
-        w = mask.to(ranges.dtype)
-        s = _linear_s(ranges, w, a_f, q_f)
+        zeros = torch.zeros(ranges.shape[1], dtype=ranges.dtype)
+        q_f, usable, s = _linear_tag_positions(ranges, mask, a_f, tags_z=zeros)
+        # The last unknown was s = |q_xy|^2 + h^2 (h: height above the anchors' plane).
         h = side * (s - (q_f[..., :2] ** 2).sum(-1)).clamp_min(0).sqrt()
         q_f = torch.cat([q_f[..., :2], h[..., None]], dim=-1)
     return q_f @ R.T + center, usable
-
-
-def _linear_s(ranges, w, a_f, q_f):
-    """Mean over anchors of d^2 - |a|^2 + 2 a.q: the estimate of |q|^2 implied by each range."""
-    a_xy = a_f[:, :2]
-    est = ranges**2 - (a_f**2).sum(-1) + 2 * torch.einsum("ak,tmk->tma", a_xy, q_f[..., :2])
-    return (w * est).sum(-1) / w.sum(-1).clamp_min(1)
 
 
 def _initial_state(ranges, mask, anchors, tags_b, planar, height, init, side):
@@ -400,7 +391,7 @@ def _initial_state(ranges, mask, anchors, tags_b, planar, height, init, side):
     dtype = ranges.dtype
     centroid = anchors.mean(0)
     if planar:
-        q, usable = _linear_tag_positions(ranges, mask, anchors, tags_b[:, 2] + height)
+        q, usable, _ = _linear_tag_positions(ranges, mask, anchors, tags_b[:, 2] + height)
         w = usable.to(dtype)  # [T,M]
         wsum = w.sum(-1, keepdim=True).clamp_min(1e-12)
         q_c = (w[..., None] * q[..., :2]).sum(1) / wsum  # [T,2]

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import roma
 import torch
 from torch import Tensor
 
@@ -10,7 +11,17 @@ from nrio.data.sequence import Sequence
 from nrio.geometry.nominal import nominal_frames
 from nrio.lsq.uls import solve_sequence
 
-STEP_KEYS = ("n_center", "n_rot", "ranges", "mask", "uls_pos_w", "uls_valid", "gt_p_w", "gt_R_w")
+STEP_KEYS = (
+    "n_center",
+    "n_rot",
+    "ranges",
+    "mask",
+    "uls_pos_w",
+    "uls_valid",
+    "uls_R_w",
+    "gt_p_w",
+    "gt_R_w",
+)
 STATIC_KEYS = ("anchors_w", "tags_b", "tag_valid", "planar", "height")
 
 
@@ -23,8 +34,6 @@ def prepare_sequence(
         uls: keyword arguments of `solve_poses` for the least-squares prior (default: the
             paper's squared residual).
     """
-    import roma
-
     uls = dict(uls or {})
     in_range = seq.mask.any(axis=1)  # [T, A]
     center, rot = nominal_frames(seq.anchors_w, in_range)
