@@ -1,7 +1,9 @@
 """Run a method over dataset splits: trajectories, TUM files, and flat metrics.
 
-Metric keys are ``<method>/<split>/<metric>`` (pooled over all frames of the split) and
-``<method>/<split>/<sequence>/<metric>``; see docs/data_format.md for the list.
+Metric keys are ``<method>/<split>/<metric>`` (pooled over all frames of the split),
+``<method>/<split>/<sequence>/<metric>`` and, for sequences with condition labels (simulated
+data), ``<method>/<split>/cond/<condition>/<metric>`` (pooled over the frames of the condition,
+`nrio.evaluation.conditions.CONDITIONS`); see docs/data_format.md for the list.
 """
 
 from __future__ import annotations
@@ -16,6 +18,14 @@ import numpy as np
 
 from nrio.data.sequence import Sequence
 from nrio.data.trajectory import Trajectory
+from nrio.evaluation.conditions import (
+    CONDITIONS,
+    align_labels,
+    condition_masks,
+    errors_frame,
+    labels_for,
+    write_errors_csv,
+)
 from nrio.evaluation.metrics import concat_errors, frame_errors, summarize
 from nrio.evaluation.tum import write_tum
 from nrio.geometry.poses import interpolate_poses
@@ -31,6 +41,7 @@ def evaluate_method(
     splits: dict[str, list[Sequence]],
     out_dir: str | Path | None = None,
     warmup: bool = True,
+    data_root: str | Path | None = None,
 ) -> tuple[dict[str, float], dict[str, dict[str, Trajectory]]]:
     """Estimate every sequence of every split and score it.
 
@@ -38,8 +49,11 @@ def evaluate_method(
         method: has ``name`` and ``estimate(Sequence) -> Trajectory``.
         splits: split name -> sequences.
         out_dir: if given, TUM files go to
-            ``out_dir/trajectories/<method>/<split>/<seq>[.gt].tum``.
+            ``out_dir/trajectories/<method>/<split>/<seq>[.gt].tum`` and per-frame errors to
+            ``<seq>.errors.csv`` beside them.
         warmup: run once on a short slice before timing (start-up excluded from frames_per_s).
+        data_root: the dataset directory, where condition labels (``<seq>/labels.csv``) are
+            looked for first (simulated data in the simulator's cache is found without it).
 
     Returns:
         (flat metrics, trajectories by split and sequence name)
@@ -53,6 +67,8 @@ def evaluate_method(
         if warmup:
             method.estimate(seqs[0].time_slice(0, min(len(seqs[0]), 200)))
         parts, valids, frames, seconds = [], [], 0, 0.0
+        cond_parts: dict[str, list] = {c: [] for c in CONDITIONS}
+        base = None if out_dir is None else Path(out_dir) / "trajectories" / name / split
         trajectories[split] = {}
         for seq in seqs:
             t0 = time.perf_counter()
@@ -60,8 +76,7 @@ def evaluate_method(
             seconds += time.perf_counter() - t0
             frames += len(seq)
             trajectories[split][seq.name] = traj
-            if out_dir is not None:
-                base = Path(out_dir) / "trajectories" / name / split
+            if base is not None:
                 write_tum(base / f"{safe_name(seq.name)}.tum", traj.t, traj.poses)
                 if seq.has_gt:
                     write_tum(
@@ -76,9 +91,26 @@ def evaluate_method(
             valids.append(traj.valid)
             for k, v in summarize(err, traj.valid).items():
                 metrics[f"{name}/{split}/{seq.name}/{k}"] = v
+            labels = labels_for(seq, data_root)
+            aligned = found = None
+            if labels is not None:
+                aligned, found = align_labels(labels, traj.t)
+                for c, sel in condition_masks(aligned, found).items():
+                    if sel.any():
+                        cond_parts[c].append(({k: e[sel] for k, e in err.items()}, traj.valid[sel]))
+            if base is not None:
+                write_errors_csv(
+                    base / f"{safe_name(seq.name)}.errors.csv",
+                    errors_frame(traj.t, err, traj.valid, aligned, found),
+                )
         if parts:
             for k, v in summarize(concat_errors(parts), np.concatenate(valids)).items():
                 metrics[f"{name}/{split}/{k}"] = v
+        for c, cp in cond_parts.items():
+            if cp:
+                pooled = concat_errors([e for e, _ in cp])
+                for k, v in summarize(pooled, np.concatenate([v for _, v in cp])).items():
+                    metrics[f"{name}/{split}/cond/{c}/{k}"] = v
         metrics[f"{name}/{split}/frames_per_s"] = frames / max(seconds, 1e-12)
     return metrics, trajectories
 
