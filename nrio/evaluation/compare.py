@@ -1,0 +1,613 @@
+"""Compare runs: aggregate ``metrics.json`` of many run directories into the paper's tables.
+
+A run directory is one that holds ``metrics.json``, ``config.yaml`` or ``.hydra/config.yaml``
+(``nrio-train`` and ``nrio-eval`` write them; a multirun directory holds one per job). Runs are
+grouped by scene (the ``experiment`` choice, else the ``data`` choice) and variant (the model's
+name plus the run's command-line overrides other than ``seed``, ``model``, ``experiment`` and
+``hydra...``); each group's figures are the mean and sample standard deviation over its runs
+(seeds). The baselines evaluated in every run (``uls``, ``uls_calib``, ...) are rows too: runs
+that give them identical figures (same data, deterministic method) count once.
+
+A run without ``metrics.json`` is ``failed``, one whose ``metrics.json`` lacks the model's figures
+of the split is ``missing``: both are listed as rows of their own, never dropped.
+
+Outputs (`write_report`): ``compare.md``, ``compare.csv`` and the PNGs ``ape_box.png``,
+``trajectories.png`` and ``error_over_time.png`` (see docs/sweeps.md).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections import defaultdict
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import yaml
+
+from nrio.evaluation.conditions import CONDITIONS, read_errors_csv
+from nrio.evaluation.tum import read_tum
+
+RUN_MARKERS = ("metrics.json", "config.yaml", ".hydra/config.yaml")
+GROUPING_EXCLUDED = {"seed", "model", "experiment"}
+BASELINE_ORDER = ("uls", "uls_calib", "uls_knn", "eskf")
+METRIC_TITLES = {
+    "ape_xy_rmse": "xy",
+    "ape_xyz_rmse": "xyz",
+    "ape_z_rmse": "z",
+    "ape_rot_deg_rmse": "rot",
+}
+SKIP_DIRS = {"trajectories", "checkpoints", "tensorboard", "lightning_logs", ".hydra"}
+
+
+# ------------------------------------------------------------------------------------ runs
+@dataclass
+class Run:
+    """One run directory and what was read from it."""
+
+    path: Path
+    scene: str
+    model: str | None  # the trained model's method name (None: an nrio-eval run)
+    seed: int | None
+    extras: tuple[str, ...]  # the overrides that make the variant (seed etc. excluded)
+    metrics: dict[str, float] | None
+    status: str = "ok"  # ok | failed | missing
+    reason: str = ""
+
+    @property
+    def variant(self) -> str:
+        name = self.model or "(eval)"
+        return f"{name} {' '.join(self.extras)}" if self.extras else name
+
+    @property
+    def methods(self) -> list[str]:
+        """Method names with figures in metrics.json."""
+        return sorted({k.split("/", 1)[0] for k in self.metrics or {}})
+
+
+def find_runs(paths: list[str | Path]) -> list[Path]:
+    """Run directories under (or at) each path, sorted, without descending into a run."""
+    out: list[Path] = []
+
+    def walk(d: Path) -> None:
+        if any((d / m).is_file() for m in RUN_MARKERS):
+            out.append(d)
+            return
+        for sub in sorted(p for p in d.iterdir() if p.is_dir() and p.name not in SKIP_DIRS):
+            walk(sub)
+
+    for p in paths:
+        p = Path(p)
+        if not p.is_dir():
+            raise FileNotFoundError(f"no such run or multirun directory: {p}")
+        walk(p)
+    return sorted(dict.fromkeys(out))
+
+
+def _load_yaml(path: Path):
+    try:
+        return yaml.safe_load(path.read_text()) if path.is_file() else None
+    except yaml.YAMLError:
+        return None
+
+
+def _override_key(o: str) -> str:
+    return o.split("=", 1)[0].lstrip("+~")
+
+
+def _is_grouping(o: str) -> bool:
+    key = _override_key(o)
+    return "=" in o and key not in GROUPING_EXCLUDED and not key.startswith("hydra")
+
+
+def read_run(path: str | Path, split: str = "test") -> Run:
+    """Read one run directory (config, overrides, Hydra's choices, metrics) and judge it."""
+    path = Path(path)
+    cfg = _load_yaml(path / "config.yaml") or _load_yaml(path / ".hydra" / "config.yaml") or {}
+    overrides = _load_yaml(path / ".hydra" / "overrides.yaml")
+    if not isinstance(overrides, list):  # the sweep subdir is Hydra's override_dirname
+        overrides = path.name.split(",") if "=" in path.name else []
+    overrides = [str(o) for o in overrides]
+    ov = {_override_key(o): o.split("=", 1)[1] for o in overrides if "=" in o}
+    hydra_cfg = _load_yaml(path / ".hydra" / "hydra.yaml") or {}
+    choices = ((hydra_cfg.get("hydra") or {}).get("runtime") or {}).get("choices") or {}
+
+    metrics = None
+    status, reason = "ok", ""
+    mpath = path / "metrics.json"
+    if mpath.is_file():
+        try:
+            metrics = {k: float(v) for k, v in json.loads(mpath.read_text()).items()}
+        except (ValueError, TypeError, AttributeError) as e:
+            status, reason = "failed", f"unreadable metrics.json: {e}"
+    else:
+        status, reason = "failed", "no metrics.json (the run stopped early: see its log)"
+
+    model = (cfg.get("model") or {}).get("name") if isinstance(cfg.get("model"), dict) else None
+    if model is None and metrics:  # nrio-train writes <model>/train/wall_s for the model only
+        trained = [k.split("/")[0] for k in metrics if k.endswith("/train/wall_s")]
+        model = trained[0] if trained else None
+    if model is None and "method" not in cfg:  # nrio-eval runs have a method, no model
+        model = ov.get("model") or choices.get("model")
+    seed = cfg.get("seed", ov.get("seed"))
+    try:
+        seed = None if seed is None else int(seed)
+    except (TypeError, ValueError):
+        seed = None
+    if "experiment" in ov or choices.get("experiment"):
+        scene = ov.get("experiment") or choices["experiment"]
+    else:
+        scene = ov.get("data") or choices.get("data") or "-"
+    extras = tuple(
+        sorted(o for o in overrides if _is_grouping(o) and not o.startswith(f"data={scene}"))
+    )
+    if status == "ok" and model is not None:
+        if not any(k.startswith(f"{model}/{split}/") for k in metrics):
+            status, reason = "missing", f"metrics.json has no {model}/{split}/... figures"
+    return Run(path, str(scene), model, seed, extras, metrics, status, reason)
+
+
+# ------------------------------------------------------------------------------ aggregation
+@dataclass
+class Row:
+    """One row of the tables: a model variant, a baseline, or a run that failed."""
+
+    scene: str
+    method: str  # the label shown
+    kind: str  # model | baseline | failed | missing
+    runs: list[Run] = field(default_factory=list)
+    values: dict[str, list[float]] = field(default_factory=dict)  # metric key -> per-run values
+    status: str = "ok"
+
+    def stats(self, key: str) -> tuple[float, float, int]:
+        v = np.asarray(self.values.get(key, []), float)
+        if len(v) == 0:
+            return math.nan, math.nan, 0
+        return float(v.mean()), float(v.std(ddof=1)) if len(v) > 1 else 0.0, len(v)
+
+
+def metric_keys(split: str, metrics: list[str], conditions: list[str]) -> list[str]:
+    """Keys (without the method) of the table cells: ``<split>/<metric>``, ``<split>/cond/...``."""
+    keys = [f"{split}/{m}" for m in metrics]
+    keys += [f"{split}/cond/{c}/{m}" for c in conditions for m in metrics]
+    return keys
+
+
+def present_conditions(runs: list[Run], split: str) -> list[str]:
+    found = {
+        k.split("/")[3]
+        for r in runs
+        for k in r.metrics or {}
+        if k.count("/") == 4 and k.split("/")[1:3] == [split, "cond"]
+    }
+    return [c for c in CONDITIONS if c in found]
+
+
+def _baseline_rank(name: str) -> tuple[int, str]:
+    return (BASELINE_ORDER.index(name) if name in BASELINE_ORDER else len(BASELINE_ORDER), name)
+
+
+def aggregate(runs: list[Run], split: str, metrics: list[str]) -> tuple[list[Row], list[str]]:
+    """Rows of the comparison (models, baselines, failed runs) and the conditions present."""
+    conds = present_conditions(runs, split)
+    keys = metric_keys(split, metrics, conds)
+    rows: list[Row] = []
+    for scene in sorted({r.scene for r in runs}):
+        in_scene = [r for r in runs if r.scene == scene]
+        groups: dict[str, list[Run]] = defaultdict(list)
+        for r in in_scene:
+            if r.model is not None:
+                groups[r.variant].append(r)
+        for variant in sorted(groups):
+            group = sorted(groups[variant], key=lambda r: (r.seed is None, r.seed, str(r.path)))
+            ok = [r for r in group if r.status == "ok"]
+            row = Row(scene, variant, "model", group)
+            for r in ok:
+                for k in keys:
+                    v = r.metrics.get(f"{r.model}/{k}")
+                    if v is not None:
+                        row.values.setdefault(k, []).append(v)
+            bad = len(group) - len(ok)
+            row.status = "ok" if not bad else f"{len(ok)}/{len(group)} ok"
+            rows.append(row)
+            for r in group:
+                if r.status != "ok":
+                    rows.append(Row(scene, f"{variant} seed={r.seed}", r.status, [r], {}, r.status))
+        # Baselines: every method in metrics.json other than the run's model.
+        base: dict[str, list[tuple[Run, tuple]]] = defaultdict(list)
+        for r in in_scene:
+            for m in r.methods:
+                if m == r.model:
+                    continue
+                vec = tuple(r.metrics.get(f"{m}/{k}") for k in keys)
+                if all(v is None for v in vec):
+                    continue
+                base[m].append((r, vec))
+        for m in sorted(base, key=_baseline_rank):
+            row = Row(scene, m, "baseline", [r for r, _ in base[m]])
+            seen = set()
+            for _, vec in base[m]:
+                sig = tuple(None if v is None else round(v, 9) for v in vec)
+                if sig in seen:  # deterministic: the same figures from another run
+                    continue
+                seen.add(sig)
+                for k, v in zip(keys, vec, strict=True):
+                    if v is not None:
+                        row.values.setdefault(k, []).append(v)
+            rows.append(row)
+        for r in in_scene:  # eval runs without any figure, and other failures without a model
+            if r.model is None and r.status != "ok":
+                rows.append(Row(scene, r.path.name, r.status, [r], {}, r.status))
+    return rows, conds
+
+
+# ----------------------------------------------------------------------------------- tables
+def _fmt(mean: float, std: float, n: int, digits: int) -> str:
+    if n == 0:
+        return "-"
+    return f"{mean:.{digits}f} ± {std:.{digits}f}"
+
+
+def table_frame(
+    rows: list[Row], split: str, metrics: list[str], conds: list[str], digits: int = 3
+) -> tuple[pd.DataFrame, pd.DataFrame | None, pd.DataFrame]:
+    """(Table III as text cells, Table IV as text cells or None, the numeric wide CSV frame).
+
+    Table III: one row per method, per scene the ``mean ± std`` of each metric and n (runs or,
+    for a baseline, distinct results). Table IV: the same per condition.
+    """
+    scenes = list(dict.fromkeys(r.scene for r in rows))
+    labels = list(dict.fromkeys((r.method, r.kind) for r in rows))
+    by = {(r.scene, r.method, r.kind): r for r in rows}
+
+    def build(key_sets: list[tuple[str, str]]) -> pd.DataFrame:
+        recs = []
+        for method, kind in labels:
+            rec = {"method": method, "kind": kind}
+            status = []
+            for scene in scenes:
+                row = by.get((scene, method, kind))
+                n_max = 0
+                for title, key in key_sets:
+                    col = f"{scene} {title}" if len(scenes) > 1 else title
+                    if row is None:
+                        rec[col] = ""
+                        continue
+                    mean, std, n = row.stats(key)
+                    n_max = max(n_max, n)
+                    rec[col] = _fmt(mean, std, n, digits)
+                ncol = f"{scene} n" if len(scenes) > 1 else "n"
+                rec[ncol] = "" if row is None else str(n_max)
+                if row is not None and row.status != "ok":
+                    status.append(row.status if len(scenes) == 1 else f"{scene}: {row.status}")
+            rec["status"] = "; ".join(status) or "ok"
+            recs.append(rec)
+        return pd.DataFrame(recs)
+
+    t3 = build([(METRIC_TITLES.get(m, m), f"{split}/{m}") for m in metrics])
+    t4 = None
+    if conds:
+        t4 = build(
+            [
+                (f"{c} {METRIC_TITLES.get(m, m)}", f"{split}/cond/{c}/{m}")
+                for c in conds
+                for m in metrics
+            ]
+        )
+    recs = []
+    for r in rows:
+        rec = {"scene": r.scene, "method": r.method, "kind": r.kind, "status": r.status}
+        rec["runs"] = len(r.runs)
+        rec["seeds"] = " ".join(str(x.seed) for x in r.runs if x.seed is not None)
+        for key in metric_keys(split, metrics, conds):
+            mean, std, n = r.stats(key)
+            rec[f"{key}/mean"], rec[f"{key}/std"], rec[f"{key}/n"] = mean, std, n
+        rec["reason"] = (
+            "; ".join(x.reason for x in r.runs if x.reason)
+            if r.kind
+            in (
+                "failed",
+                "missing",
+            )
+            else ""
+        )
+        recs.append(rec)
+    return t3, t4, pd.DataFrame(recs)
+
+
+def _markdown(df: pd.DataFrame) -> str:
+    cols = [str(c) for c in df.columns]
+    lines = ["| " + " | ".join(cols) + " |", "|" + "|".join("---" for _ in cols) + "|"]
+    for _, r in df.iterrows():
+        lines.append("| " + " | ".join(str(v).replace("|", "\\|") for v in r.tolist()) + " |")
+    return "\n".join(lines)
+
+
+# ------------------------------------------------------------------------------------ plots
+def _errors_file(run: Run, method: str, split: str, seq: str) -> Path:
+    return run.path / "trajectories" / method / split / f"{seq}.errors.csv"
+
+
+def _sequences(run: Run, method: str, split: str) -> list[str]:
+    d = run.path / "trajectories" / method / split
+    return sorted(p.name[: -len(".errors.csv")] for p in d.glob("*.errors.csv"))
+
+
+def plot_methods(rows: list[Row], scene: str) -> list[tuple[str, Run, str]]:
+    """(label, run, method) to plot per scene: each variant's first good run, each baseline's
+    first run."""
+    out = []
+    for r in rows:
+        if r.scene != scene or r.kind not in ("model", "baseline"):
+            continue
+        good = [x for x in r.runs if x.status == "ok"] if r.kind == "model" else r.runs
+        if good:
+            out.append((r.method, good[0], good[0].model if r.kind == "model" else r.method))
+    return out
+
+
+def _figure(nrows: int, ncols: int = 1, w: float = 10.0, h: float = 4.0):
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(w * ncols, h * nrows), layout="constrained")
+    axes = fig.subplots(nrows, ncols, squeeze=False)
+    return fig, axes
+
+
+def plot_ape_box(rows: list[Row], split: str, out: Path) -> Path | None:
+    """Per-frame xyz error per method (all runs of a variant pooled), one panel per scene."""
+    scenes = list(dict.fromkeys(r.scene for r in rows if r.kind in ("model", "baseline")))
+    data = {}
+    for scene in scenes:
+        for r in rows:
+            if r.scene != scene or r.kind not in ("model", "baseline"):
+                continue
+            runs = [x for x in r.runs if x.status == "ok"] if r.kind == "model" else r.runs[:1]
+            errs = []
+            for run in runs:
+                m = run.model if r.kind == "model" else r.method
+                for seq in _sequences(run, m, split):
+                    errs.append(read_errors_csv(_errors_file(run, m, split, seq))["err_xyz"])
+            if errs:
+                data.setdefault(scene, []).append((r.method, np.concatenate(errs)))
+    if not data:
+        return None
+    fig, axes = _figure(len(data), h=4.5)
+    for ax, (scene, items) in zip(axes[:, 0], data.items(), strict=True):
+        ax.boxplot([e for _, e in items], showfliers=False)
+        ax.set_xticks(range(1, len(items) + 1), [m for m, _ in items], rotation=20, ha="right")
+        ax.set_ylabel("APE xyz [m]")
+        ax.set_title(f"{scene} / {split}: per-frame APE (whiskers 1.5 IQR, outliers hidden)")
+        ax.grid(True, axis="y", alpha=0.3)
+    fig.savefig(out, dpi=110)
+    return out
+
+
+def _first_sequence(rows: list[Row], scene: str, split: str) -> str | None:
+    for _label, run, m in plot_methods(rows, scene):
+        seqs = _sequences(run, m, split)
+        if seqs:
+            return seqs[0]
+    return None
+
+
+def plot_trajectories(rows: list[Row], split: str, out: Path) -> Path | None:
+    """xy of one sequence per scene: ground truth, ULS and each variant's first seed."""
+    panels = []
+    for scene in dict.fromkeys(r.scene for r in rows):
+        seq = _first_sequence(rows, scene, split)
+        if seq is None:
+            continue
+        lines, gt = [], None
+        for label, run, m in plot_methods(rows, scene):
+            kind = next(r.kind for r in rows if r.scene == scene and r.method == label)
+            if kind == "baseline" and m != "uls":
+                continue
+            p = run.path / "trajectories" / m / split / f"{seq}.tum"
+            if not p.is_file():
+                continue
+            lines.append((label, read_tum(p)[1]))
+            g = p.with_name(f"{seq}.gt.tum")
+            if gt is None and g.is_file():
+                gt = read_tum(g)[1]
+        if lines:
+            panels.append((scene, seq, gt, lines))
+    if not panels:
+        return None
+    fig, axes = _figure(1, len(panels), w=6.0, h=6.0)
+    for ax, (scene, seq, gt, lines) in zip(axes[0], panels, strict=True):
+        if gt is not None:
+            ax.plot(gt[:, 0], gt[:, 1], "k-", lw=2.0, label="ground truth")
+        for label, p in lines:
+            style = dict(lw=0.8, alpha=0.6, color="tab:gray") if label == "uls" else dict(lw=1.2)
+            ax.plot(p[:, 0], p[:, 1], label=label, **style)
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.set_xlabel("x [m]")
+        ax.set_ylabel("y [m]")
+        ax.set_title(f"{scene} / {split} / {seq}")
+        ax.legend(fontsize=8)
+        ax.grid(True, alpha=0.3)
+    fig.savefig(out, dpi=110)
+    return out
+
+
+def _spans(t: np.ndarray, flag: np.ndarray) -> list[tuple[float, float]]:
+    """Time intervals where ``flag`` holds."""
+    f = np.concatenate([[False], np.asarray(flag, bool), [False]])
+    d = np.diff(f.astype(int))
+    starts, stops = np.flatnonzero(d == 1), np.flatnonzero(d == -1) - 1
+    return [(t[a], t[b]) for a, b in zip(starts, stops, strict=True)]
+
+
+def plot_error_over_time(rows: list[Row], split: str, out: Path) -> Path | None:
+    """xyz error vs time of one sequence per scene, anchors in range on a twin axis, shaded
+    outside-hull (grey) and missing-anchor (red) periods."""
+    panels = []
+    for scene in dict.fromkeys(r.scene for r in rows):
+        seq = _first_sequence(rows, scene, split)
+        if seq is None:
+            continue
+        lines, labels = [], None
+        for label, run, m in plot_methods(rows, scene):
+            p = _errors_file(run, m, split, seq)
+            if not p.is_file():
+                continue
+            df = read_errors_csv(p)
+            lines.append((label, df))
+            if labels is None and "num_anchors" in df:
+                labels = df
+        if lines:
+            panels.append((scene, seq, lines, labels))
+    if not panels:
+        return None
+    fig, axes = _figure(len(panels), w=12.0, h=4.0)
+    for ax, (scene, seq, lines, labels) in zip(axes[:, 0], panels, strict=True):
+        if labels is not None:
+            t = labels["t"].to_numpy()
+            shaded = []
+            for col, color, name in (
+                ("inside_hull", "0.6", "outside hull"),
+                ("missing_window", "tab:red", "missing-anchor window"),
+            ):
+                if col not in labels:
+                    continue
+                flag = labels[col].fillna(1 if col == "inside_hull" else 0).to_numpy(int)
+                flag = flag == 0 if col == "inside_hull" else flag == 1
+                for i, (a, b) in enumerate(_spans(t, flag)):
+                    ax.axvspan(a, b, color=color, alpha=0.15, lw=0, label=None if i else name)
+                    shaded.append(name)
+            tw = ax.twinx()
+            tw.step(t, labels["num_anchors"].astype(float), "k:", lw=0.8, where="post")
+            tw.set_ylabel("anchors in range")
+            tw.set_ylim(bottom=0)
+        for label, df in lines:
+            ax.plot(df["t"], df["err_xyz"], lw=1.0, label=label)
+        ax.set_xlabel("t [s]")
+        ax.set_ylabel("APE xyz [m]")
+        ax.set_ylim(bottom=0)
+        ax.set_title(f"{scene} / {split} / {seq}")
+        ax.legend(fontsize=8, loc="upper left")
+        ax.grid(True, alpha=0.3)
+    fig.savefig(out, dpi=110)
+    return out
+
+
+# ----------------------------------------------------------------------------------- report
+@dataclass
+class Report:
+    runs: list[Run]
+    rows: list[Row]
+    conditions: list[str]
+    table3: pd.DataFrame
+    table4: pd.DataFrame | None
+    wide: pd.DataFrame
+    files: dict[str, Path]
+
+
+def compare(
+    paths: list[str | Path],
+    out: str | Path,
+    split: str = "test",
+    metrics: tuple[str, ...] = ("ape_xy_rmse", "ape_xyz_rmse"),
+    plots: bool = True,
+    digits: int = 3,
+) -> Report:
+    """Find the runs under ``paths``, aggregate them and write the tables and plots to ``out``.
+
+    Raises:
+        FileNotFoundError: a path does not exist, or no run directory is found under them.
+    """
+    dirs = find_runs(paths)
+    if not dirs:
+        raise FileNotFoundError(
+            f"no run directory (with {' or '.join(RUN_MARKERS)}) under {[str(p) for p in paths]}"
+        )
+    runs = [read_run(d, split) for d in dirs]
+    rows, conds = aggregate(runs, split, list(metrics))
+    t3, t4, wide = table_frame(rows, split, list(metrics), conds, digits)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    files = {"csv": out / "compare.csv", "md": out / "compare.md"}
+    wide.to_csv(files["csv"], index=False)
+    if plots:
+        for name, fn in (
+            ("ape_box", plot_ape_box),
+            ("trajectories", plot_trajectories),
+            ("error_over_time", plot_error_over_time),
+        ):
+            p = fn(rows, split, out / f"{name}.png")
+            if p is not None:
+                files[name] = p
+    files["md"].write_text(_report_markdown(runs, t3, t4, split, list(metrics), files, out))
+    return Report(runs, rows, conds, t3, t4, wide, files)
+
+
+def _report_markdown(runs, t3, t4, split, metrics, files, out: Path) -> str:
+    names = ", ".join(METRIC_TITLES.get(m, m) for m in metrics)
+    parts = [
+        f"# Comparison of {len(runs)} run(s), split `{split}`",
+        "",
+        f"APE RMSE [m] ({names}), no alignment: mean ± sample std over the runs (seeds) of each "
+        "variant; n counts runs, and for a baseline its distinct results (a deterministic "
+        "baseline gives one).",
+        "",
+        "## Table III: all frames",
+        "",
+        _markdown(t3),
+    ]
+    if t4 is not None:
+        parts += [
+            "",
+            "## Table IV: per condition",
+            "",
+            "`inside_hull` / `outside_hull`: body inside / outside the anchors' convex hull "
+            "(outdoor: `outside_hull` is the paper's *Out to In*); `normal` / `missing`: "
+            "outside / inside a missing-anchor window.",
+            "",
+            _markdown(t4),
+        ]
+    parts += [
+        "",
+        "## Runs",
+        "",
+        "| run | scene | variant | seed | status |",
+        "|---|---|---|---|---|",
+    ]
+    for r in runs:
+        rel = _rel(r.path, out)
+        status = r.status if not r.reason else f"{r.status}: {r.reason}"
+        parts.append(f"| {rel} | {r.scene} | {r.variant} | {r.seed} | {status} |")
+    pngs = [k for k in ("ape_box", "trajectories", "error_over_time") if k in files]
+    if pngs:
+        parts += ["", "## Plots", ""]
+        parts += [f"![{k}]({files[k].name})" for k in pngs]
+    return "\n".join(parts) + "\n"
+
+
+def _rel(p: Path, base: Path) -> str:
+    try:
+        return str(p.resolve().relative_to(base.resolve()))
+    except ValueError:
+        return str(p)
+
+
+def print_report(report: Report) -> None:
+    """Table III (and IV) on the console (rich)."""
+    from rich.console import Console
+    from rich.table import Table
+
+    console = Console(width=160)
+    for title, df in (("Table III", report.table3), ("Table IV", report.table4)):
+        if df is None:
+            continue
+        table = Table(title=f"{title}: APE RMSE [m], mean ± std over seeds")
+        for c in df.columns:
+            table.add_column(
+                str(c), justify="left" if c in ("method", "kind", "status") else "right"
+            )
+        for _, r in df.iterrows():
+            style = "red" if r["kind"] in ("failed", "missing") else None
+            table.add_row(*[str(v) for v in r.tolist()], style=style)
+        console.print(table)
