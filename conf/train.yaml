@@ -10,10 +10,10 @@ defaults:
   - trainer: cpu
   - logger: tensorboard
   - callbacks: default
-  - experiment: indoor
   - method@baselines.uls: uls            # classical baselines run in the same table
   - method@baselines.uls_calib: uls_calib
   - method@baselines.uls_knn: uls_knn
+  - experiment: indoor                   # after the baselines: it may switch one off (null)
   - debug: null                          # debug=smoke: a tiny run (applied last)
 
 seed: 0
@@ -30,6 +30,8 @@ prior_uls:               # the least-squares prior of ULSG (nrio.lsq.uls.solve_p
 module:                  # nrio.training.module.NRIOModule
   init_pos_sigma: 0.05   # m, noise on the ground-truth start of a training window
   init_yaw_sigma_deg: 3.0
+  init_tilt_sigma_deg: 0.0   # roll/pitch noise on the start (6-DoF scenes)
+  init_vel_sigma: 0.1    # m/s, noise on the ground-truth start velocity (IR variants)
   init_uls_prob: 0.3     # probability of starting a window from its ULS pose instead
   tbptt: null            # truncated BPTT length in steps (null: whole window)
 augment:

@@ -11,7 +11,7 @@ from torch import Tensor
 from torch.utils.data import DataLoader, Dataset
 
 from nrio.data.splits import load_splits
-from nrio.training.prepare import STATIC_KEYS, STEP_KEYS, prepare_sequence
+from nrio.training.prepare import IMU_KEYS, STATIC_KEYS, STEP_KEYS, prepare_sequence
 
 
 class WindowDataset(Dataset):
@@ -42,9 +42,18 @@ class WindowDataset(Dataset):
 
 
 def collate_windows(items: list[dict[str, Tensor]]) -> dict[str, Tensor]:
-    """Stack items, padding tags (M) and anchors (A) to the largest of the batch."""
+    """Stack items, padding tags (M), anchors (A) and IMU samples per step (S) to the largest
+    of the batch (padding is masked: ``mask``, ``tag_valid``, ``imu_mask``)."""
     M = max(it["tags_b"].shape[0] for it in items)
     A = max(it["anchors_w"].shape[0] for it in items)
+    S = max((it["imu"].shape[1] for it in items if "imu" in it), default=0)
+    keys = set(items[0])
+    for it in items[1:]:
+        if set(it) != keys:
+            raise ValueError(
+                "windows of one batch carry different data (IMU in some sequences only?): "
+                f"{sorted(keys ^ set(it))}"
+            )
     out: dict[str, Tensor] = {}
     for key in items[0]:
         vals = []
@@ -58,6 +67,10 @@ def collate_windows(items: list[dict[str, Tensor]]) -> dict[str, Tensor]:
                 v = torch.nn.functional.pad(v, (0, 0, 0, M - v.shape[0]))
             elif key == "tag_valid":
                 v = torch.nn.functional.pad(v, (0, M - v.shape[0]))
+            elif key == "imu":  # [K, s, 6]
+                v = torch.nn.functional.pad(v, (0, 0, 0, S - v.shape[1]))
+            elif key in IMU_KEYS:  # [K, s]
+                v = torch.nn.functional.pad(v, (0, S - v.shape[1]))
             vals.append(v)
         out[key] = torch.stack(vals)
     return out

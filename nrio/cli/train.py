@@ -133,6 +133,8 @@ def run(cfg: DictConfig, run_dir: Path) -> dict[str, float]:
     write_json(run_dir / "metrics.json", metrics)  # the model's figures are safe from here on
     methods, failed = [name], []
     for key, bcfg in (cfg.get("baselines") or {}).items():
+        if bcfg is None:  # switched off by the experiment (``baselines.<key>: null``)
+            continue
         try:
             method = instantiate(bcfg)
             if method.needs_training:

@@ -3,16 +3,23 @@
 Variants are compositions of the same parts (chosen by config, never by subclassing):
 - UG: the graph network alone; its prior is its own previous estimate.
 - ULSG: UG whose body node also carries the least-squares (ULS) x, y in N.
-- IR-UG / IR-ULSG (with an IMU network): the prior is the previous estimate (+) the IMU delta and
-  the inertial features join the body node (see the inertial-network issue).
+- IR-UG / IR-ULSG: an IMU network (`nrio.models.inertial.InertialNet`) predicts the pose delta
+  since the previous step; the prior is the previous estimate (+) that delta (positions add,
+  rotations compose) and the inertial features join the body node.
 
 Per step k the model works in that step's nominal frame N_k: the prior is transformed W -> N_k,
 the network predicts the pose in N_k, and the estimate is transformed back to W to become the
 next step's prior. Steps without any range return the prior unchanged.
+
+The recurrent state is a dict: ``p`` [B,3] and ``R`` [B,3,3] (the pose in W), plus for the IR
+variants ``v`` [B,3] (velocity in W) and ``h`` (the GRU state). The velocity is carried like an
+alpha-beta filter's: predicted with the IMU's acceleration, then corrected by a learned gain
+times the graph's correction of the prior per second (docs/architecture.md).
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 
 import roma
@@ -24,6 +31,9 @@ from nrio.geometry.rotations import rotmat_to_6d, yaw_of, yaw_rotmat
 from nrio.graphs.builder import build_graphs
 
 STEP_INPUTS = ("n_center", "n_rot", "ranges", "mask", "uls_pos_w", "uls_valid", "uls_R_w")
+IMU_INPUTS = ("imu", "imu_dt", "imu_mask", "step_dt")
+STATIC_INPUTS = ("anchors_w", "tags_b", "tag_valid", "planar", "height")
+State = dict[str, Tensor]
 ANCHOR_DIM, TAG_DIM, POSE_DIM = 4, 3, 9  # anchor (xyz in N, range), tag (xyz in B), pose (xyz, 6-D)
 
 
@@ -31,7 +41,9 @@ class RangingOdometry(nn.Module):
     """Args:
     graph_net: a callable (anchor_dim, tag_dim, body_dim) -> nn.Module (a Hydra partial of
         `nrio.models.uwb_gat.UWBGraphNet`).
-    name: the variant's name (ug, ulsg, ...), used for metric keys.
+    name: the variant's name (ug, ulsg, ir_ug, ir_ulsg), used for metric keys.
+    inertial: optional IMU network (an `InertialNet`, or a callable returning one): IR-UG and
+        IR-ULSG. Every sequence then needs IMU data.
     use_ls: add the ULS x, y in N, its offset from the prior and its validity to the body node
         (ULSG).
     ls_rotation: with ``use_ls``, also add the ULS orientation in N (6-D); the paper gives the
@@ -44,17 +56,20 @@ class RangingOdometry(nn.Module):
     residual_scale: metres per unit of the small error-like inputs (range residuals at the
         prior, ULS minus prior): centimetre signals would otherwise reach the network as ~0.01
         next to inputs of ~1, and training can stall for epochs before it uses them.
+    velocity_gain: initial gain of the velocity correction (IR variants; learned, per axis).
     """
 
     def __init__(
         self,
         graph_net: Callable[..., nn.Module],
         name: str = "ug",
+        inertial: nn.Module | Callable[[], nn.Module] | None = None,
         use_ls: bool = False,
         ls_rotation: bool = False,
         prior_residual: bool = False,
         length_scale: float = 1.0,
         residual_scale: float = 0.1,
+        velocity_gain: float = 0.2,
     ):
         super().__init__()
         self.name = name
@@ -63,32 +78,68 @@ class RangingOdometry(nn.Module):
         self.prior_residual = prior_residual
         self.length_scale = float(length_scale)
         self.residual_scale = float(residual_scale)
-        body_dim = POSE_DIM + (5 if use_ls else 0) + (6 if self.ls_rotation else 0)
+        if inertial is not None and not isinstance(inertial, nn.Module):
+            inertial = inertial()
+        self.inertial = inertial
+        feat_dim = inertial.feat_dim if inertial is not None else 0
+        body_dim = POSE_DIM + (5 if use_ls else 0) + (6 if self.ls_rotation else 0) + feat_dim
         self.graph_net = graph_net(
             anchor_dim=ANCHOR_DIM + 4 * int(prior_residual), tag_dim=TAG_DIM, body_dim=body_dim
         )
+        if inertial is not None:
+            g = min(max(velocity_gain, 1e-3), 1 - 1e-3)
+            self.velocity_gain_logit = nn.Parameter(torch.full((3,), math.log(g / (1 - g))))
+
+    @property
+    def uses_imu(self) -> bool:
+        return self.inertial is not None
+
+    @property
+    def step_inputs(self) -> tuple[str, ...]:
+        """The per-step tensors `step` reads (besides the static ones)."""
+        return STEP_INPUTS + (IMU_INPUTS if self.uses_imu else ())
+
+    def initial_state(self, p_w: Tensor, R_w: Tensor, v_w: Tensor | None = None) -> State:
+        """The recurrent state before the first step: a pose (and a velocity, default 0)."""
+        state = {"p": p_w, "R": R_w}
+        if self.uses_imu:
+            state["v"] = torch.zeros_like(p_w) if v_w is None else v_w
+            state["h"] = self.inertial.initial_state(p_w.shape[0], p_w)
+        return state
 
     # ------------------------------------------------------------------------------ step
-    def step(
-        self, p_w: Tensor, R_w: Tensor, x: dict[str, Tensor]
-    ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    def step(self, state: State, x: dict[str, Tensor]) -> tuple[State, dict[str, Tensor]]:
         """One time step for a batch of B items.
 
         Args:
-            p_w, R_w: [B, 3], [B, 3, 3] the prior pose in W.
+            state: the recurrent state (see `initial_state`): the previous estimate in W.
             x: step inputs: ``anchors_w`` [B,A,3], ``tags_b`` [B,M,3], ``tag_valid`` [B,M],
                 ``n_center`` [B,3], ``n_rot`` [B,3,3], ``ranges``/``mask`` [B,M,A],
                 ``uls_pos_w`` [B,3], ``uls_R_w`` [B,3,3], ``uls_valid`` [B], ``planar`` [B],
-                ``height`` [B].
+                ``height`` [B]; for the IR variants ``imu`` [B,S,6], ``imu_dt``/``imu_mask``
+                [B,S], ``step_dt`` [B].
 
         Returns:
-            the estimate in W (p_w [B,3], R_w [B,3,3]) and in N (p_n, R_n).
+            the new state and the outputs ``p_w`` [B,3], ``R_w`` [B,3,3] (the estimate in W),
+            ``p_n``, ``R_n`` (in N), and ``delta_w`` [B,3] (the IMU network's position delta,
+            IR variants).
         """
         s = self.length_scale
         # Unmeasured entries may hold anything (NaN included): they must never reach a network.
         x = dict(x, ranges=torch.where(x["mask"], x["ranges"], torch.zeros_like(x["ranges"])))
         c, Rn = x["n_center"], x["n_rot"]
-        p_n = points_w_to_n(p_w, c, Rn)  # [B,3]
+        p_w, R_w = state["p"], state["R"]
+        outputs: dict[str, Tensor] = {}
+        feats: list[Tensor] = []
+        if self.uses_imu:
+            ir = self.inertial(
+                x["imu"], x["imu_dt"], x["imu_mask"], R_w, state["v"], x["step_dt"], state["h"]
+            )
+            p_w = p_w + ir["delta_p"]  # the prior: previous estimate (+) the IMU delta
+            R_w = ir["delta_R"] @ R_w
+            outputs["delta_w"] = ir["delta_p"]
+            feats.append(ir["feat"])
+        p_n = points_w_to_n(p_w, c, Rn)  # [B,3] the prior in N
         R_n = rotations_w_to_n(R_w, Rn)  # [B,3,3]
         anchors_n = points_w_to_n(x["anchors_w"], c[:, None], Rn[:, None])  # [B,A,3]
         body = [p_n / s, rotmat_to_6d(R_n)]
@@ -103,6 +154,7 @@ class RangingOdometry(nn.Module):
             ]
             if self.ls_rotation:
                 body.append(rotmat_to_6d(rotations_w_to_n(x["uls_R_w"], Rn)) * valid)
+        body += feats
         extra = None
         if self.prior_residual:
             # What one Gauss-Newton step would use: the range residual at the prior and the
@@ -135,34 +187,55 @@ class RangingOdometry(nn.Module):
             planar, torch.cat([p_new_w[:, :2], x["height"][:, None]], dim=-1), p_new_w
         )
         R_new_w = torch.where(planar[..., None], yaw_rotmat(yaw_of(R_new_w)), R_new_w)
-        return p_new_w, R_new_w, points_w_to_n(p_new_w, c, Rn), rotations_w_to_n(R_new_w, Rn)
+        new_state = {"p": p_new_w, "R": R_new_w}
+        if self.uses_imu:
+            dt = x["step_dt"].clamp_min(1e-3)[:, None]
+            gain = torch.sigmoid(self.velocity_gain_logit)
+            v_pred = state["v"] + ir["accel"] * dt
+            new_state["v"] = v_pred + gain * (p_new_w - p_w) / dt
+            new_state["h"] = ir["h"]
+        outputs.update(
+            p_w=p_new_w,
+            R_w=R_new_w,
+            p_n=points_w_to_n(p_new_w, c, Rn),
+            R_n=rotations_w_to_n(R_new_w, Rn),
+        )
+        return new_state, outputs
 
     # ---------------------------------------------------------------------------- rollout
     def rollout(
-        self, batch: dict[str, Tensor], p0_w: Tensor, R0_w: Tensor, tbptt: int | None = None
+        self, batch: dict[str, Tensor], state: State, tbptt: int | None = None
     ) -> dict[str, Tensor]:
         """Run K steps of a batch of windows, each step's estimate being the next prior.
 
         Args:
             batch: per-step tensors [B, K, ...] (see `step`) and per-window ones [B, ...]
                 (``anchors_w``, ``tags_b``, ``tag_valid``, ``planar``, ``height``).
-            p0_w, R0_w: the prior of the first step.
+            state: the state before the first step (`initial_state`).
             tbptt: detach the recurrent state every ``tbptt`` steps (None: full BPTT).
 
         Returns:
-            ``p_w`` [B,K,3], ``R_w`` [B,K,3,3], ``p_n`` [B,K,3], ``R_n`` [B,K,3,3].
+            every output of `step` stacked over steps: ``p_w`` [B,K,3], ``R_w`` [B,K,3,3],
+            ``p_n``, ``R_n`` (and ``delta_w`` [B,K,3] for the IR variants).
         """
+        self.check_inputs(batch)
         K = batch["ranges"].shape[1]
-        static = {k: batch[k] for k in ("anchors_w", "tags_b", "tag_valid", "planar", "height")}
-        p, R = p0_w, R0_w
-        outs: dict[str, list[Tensor]] = {"p_w": [], "R_w": [], "p_n": [], "R_n": []}
+        static = {k: batch[k] for k in STATIC_INPUTS}
+        outs: dict[str, list[Tensor]] = {}
         for k in range(K):
             if tbptt and k and k % tbptt == 0:
-                p, R = p.detach(), R.detach()
+                state = {key: v.detach() for key, v in state.items()}
             x = dict(static)
-            for key in STEP_INPUTS:
+            for key in self.step_inputs:
                 x[key] = batch[key][:, k]
-            p, R, p_n, R_n = self.step(p, R, x)
-            for key, v in zip(("p_w", "R_w", "p_n", "R_n"), (p, R, p_n, R_n), strict=True):
-                outs[key].append(v)
+            state, out = self.step(state, x)
+            for key, v in out.items():
+                outs.setdefault(key, []).append(v)
         return {k: torch.stack(v, dim=1) for k, v in outs.items()}
+
+    def check_inputs(self, inputs: dict[str, Tensor], where: str = "the batch") -> None:
+        """A clear error when an IR variant meets data without an IMU."""
+        missing = [k for k in self.step_inputs if k not in inputs]
+        if missing:
+            hint = " (this variant needs IMU data)" if "imu" in missing else ""
+            raise ValueError(f"model {self.name}: {where} lacks {missing}{hint}")

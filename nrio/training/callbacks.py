@@ -24,6 +24,9 @@ class EpochSummary(L.Callback):
         m = trainer.callback_metrics
         vals = " ".join(f"{k}={float(m[k]):.4f}" for k in self.keys if k in m)
         log.info(
-            "epoch %d/%d (%.0f s): %s", trainer.current_epoch + 1, trainer.max_epochs,
-            time.perf_counter() - self._t0, vals,
+            "epoch %d/%d (%.0f s): %s",
+            trainer.current_epoch + 1,
+            trainer.max_epochs,
+            time.perf_counter() - self._t0,
+            vals,
         )

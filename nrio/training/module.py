@@ -26,7 +26,11 @@ class NRIOModule(L.LightningModule):
         augment: callables applied to training batches.
         init_pos_sigma: std (m) of the noise on the ground-truth start pose of a training window.
         init_yaw_sigma_deg: std (degrees) of the yaw noise on that start pose.
+        init_tilt_sigma_deg: std (degrees) of roll and pitch noise on that start pose (6-DoF
+            sequences only).
         init_uls_prob: probability that a training window starts from its ULS pose instead.
+        init_vel_sigma: std (m/s) of the noise on the ground-truth start velocity of a training
+            window (IR variants; validation windows start at rest, like an online run).
         tbptt: truncated back-propagation length (steps; None = the whole window).
     """
 
@@ -39,7 +43,9 @@ class NRIOModule(L.LightningModule):
         augment: list[Callable] | None = None,
         init_pos_sigma: float = 0.05,
         init_yaw_sigma_deg: float = 3.0,
+        init_tilt_sigma_deg: float = 0.0,
         init_uls_prob: float = 0.3,
+        init_vel_sigma: float = 0.1,
         tbptt: int | None = None,
     ):
         super().__init__()
@@ -50,13 +56,23 @@ class NRIOModule(L.LightningModule):
         self.augment = list(augment or [])
         self.init_pos_sigma = init_pos_sigma
         self.init_yaw_sigma = math.radians(init_yaw_sigma_deg)
+        self.init_tilt_sigma = math.radians(init_tilt_sigma_deg)
         self.init_uls_prob = init_uls_prob
+        self.init_vel_sigma = init_vel_sigma
         self.tbptt = tbptt
         self._val_sq: list[Tensor] = []
         self._val_sq_xyz: list[Tensor] = []
         self._val_plot: dict[str, np.ndarray] | None = None
 
     # ---------------------------------------------------------------- start of a window
+    def initial_state(self, batch: dict[str, Tensor], train: bool) -> dict[str, Tensor]:
+        p0, R0 = self.initial_pose(batch, train)
+        v0 = None
+        if train and self.model.uses_imu and "gt_v_w" in batch:
+            v_gt = batch["gt_v_w"][:, 0]
+            v0 = v_gt + torch.randn_like(v_gt) * self.init_vel_sigma
+        return self.model.initial_state(p0, R0, v0)
+
     def initial_pose(self, batch: dict[str, Tensor], train: bool) -> tuple[Tensor, Tensor]:
         p_gt, R_gt = batch["gt_p_w"][:, 0], batch["gt_R_w"][:, 0]
         uls_ok = batch["uls_valid"][:, 0]
@@ -69,10 +85,10 @@ class NRIOModule(L.LightningModule):
         B = p_gt.shape[0]
         noise_p = torch.randn_like(p_gt) * self.init_pos_sigma
         noise_p[:, 2] = torch.where(batch["planar"], torch.zeros_like(noise_p[:, 2]), noise_p[:, 2])
-        yaw = torch.randn(B, dtype=p_gt.dtype, device=p_gt.device) * self.init_yaw_sigma
-        dR = roma.rotvec_to_rotmat(
-            torch.stack([torch.zeros_like(yaw), torch.zeros_like(yaw), yaw], -1)
-        )
+        rotvec = torch.randn(B, 3, dtype=p_gt.dtype, device=p_gt.device)
+        tilt = torch.where(batch["planar"], 0.0, self.init_tilt_sigma)[:, None]
+        rotvec = rotvec * torch.cat([tilt, tilt, torch.full_like(tilt, self.init_yaw_sigma)], -1)
+        dR = roma.rotvec_to_rotmat(rotvec)
         p0, R0 = p_gt + noise_p, dR @ R_gt
         use_uls = uls_ok & (torch.rand(B, device=p_gt.device) < self.init_uls_prob)
         return (
@@ -81,8 +97,8 @@ class NRIOModule(L.LightningModule):
         )
 
     def _forward_loss(self, batch: dict[str, Tensor], train: bool):
-        p0, R0 = self.initial_pose(batch, train)
-        out = self.model.rollout(batch, p0, R0, tbptt=self.tbptt if train else None)
+        state = self.initial_state(batch, train)
+        out = self.model.rollout(batch, state, tbptt=self.tbptt if train else None)
         losses = self.loss(out, batch["gt_p_w"], batch["gt_R_w"], batch["n_center"], batch["n_rot"])
         return out, losses
 

@@ -12,8 +12,8 @@ import torch
 from nrio.data.sequence import Sequence
 from nrio.data.trajectory import Trajectory
 from nrio.geometry.rotations import pr_to_poses
-from nrio.models.fusion import STEP_INPUTS, RangingOdometry
-from nrio.training.prepare import STATIC_KEYS, first_valid_uls, prepare_sequence
+from nrio.models.fusion import STATIC_INPUTS, RangingOdometry
+from nrio.training.prepare import first_valid_uls, prepare_sequence
 
 
 @torch.no_grad()
@@ -26,18 +26,19 @@ def run_online(
     # slower scatter_add with 2 threads on a busy 2-core machine).
     torch.set_num_threads(1)
     model.eval()
+    model.check_inputs(prep, "the sequence")
     k0 = first_valid_uls(prep)
-    p = prep["uls_pos_w"][k0][None]
-    R = prep["uls_R_w"][k0][None]
-    static = {k: prep[k][None] for k in STATIC_KEYS}
+    # The start: the first ULS pose, at rest (IR variants).
+    state = model.initial_state(prep["uls_pos_w"][k0][None], prep["uls_R_w"][k0][None])
+    static = {k: prep[k][None] for k in STATIC_INPUTS}
     T = len(prep["ranges"])
     ps, Rs = torch.empty(T, 3), torch.empty(T, 3, 3)
     for k in range(T):
         x = dict(static)
-        for key in STEP_INPUTS:
+        for key in model.step_inputs:
             x[key] = prep[key][k][None]
-        p, R, _, _ = model.step(p, R, x)
-        ps[k], Rs[k] = p[0], R[0]
+        state, _ = model.step(state, x)
+        ps[k], Rs[k] = state["p"][0], state["R"][0]
     model.train(was_training)
     torch.set_num_threads(threads)
     poses = pr_to_poses(ps.double(), Rs.double()).numpy()

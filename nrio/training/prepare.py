@@ -21,7 +21,13 @@ STEP_KEYS = (
     "uls_R_w",
     "gt_p_w",
     "gt_R_w",
+    "gt_v_w",
+    "step_dt",
+    "imu",
+    "imu_dt",
+    "imu_mask",
 )
+IMU_KEYS = ("imu", "imu_dt", "imu_mask")  # [T, S, ...]: padded to the batch's largest S
 STATIC_KEYS = ("anchors_w", "tags_b", "tag_valid", "planar", "height")
 
 
@@ -52,11 +58,69 @@ def prepare_sequence(
         "planar": torch.tensor(bool(seq.meta.planar)),
         "height": torch.tensor(float(seq.meta.height or 0.0)),
     }
+    out["step_dt"] = torch.from_numpy(step_durations(seq.t))
+    if seq.has_imu:
+        out.update(imu_per_step(seq.t, seq.imu_t, seq.imu))
     if seq.has_gt:
         gt = seq.gt_at_steps()
         out["gt_p_w"] = torch.from_numpy(gt[:, :3])
         out["gt_R_w"] = roma.unitquat_to_rotmat(torch.from_numpy(gt[:, 3:]))
+        out["gt_v_w"] = torch.from_numpy(gt_velocity(seq))
     return {k: (v.to(dtype) if v.is_floating_point() else v) for k, v in out.items()}
+
+
+def step_durations(t: np.ndarray) -> np.ndarray:
+    """[T] seconds since the previous step (the first step gets the median step duration)."""
+    dt = np.diff(t, prepend=np.nan)
+    dt[0] = np.median(dt[1:]) if len(t) > 1 else 0.0
+    return dt
+
+
+def imu_per_step(
+    t: np.ndarray, imu_t: np.ndarray, imu: np.ndarray, max_gap: float = 0.1
+) -> dict[str, Tensor]:
+    """The IMU samples of each step, padded: those in ``(t[k-1], t[k]]`` belong to step k.
+
+    Returns ``imu`` [T, S, 6] (body frame, as measured), ``imu_dt`` [T, S] (each sample's
+    integration weight: the time since the previous sample, capped at ``max_gap`` seconds so
+    that a gap in the IMU stream is not integrated as one long sample) and ``imu_mask`` [T, S];
+    S is the largest number of samples of any step (at least 1). Steps may hold different
+    numbers of samples (IMU rate changes, dropped samples); the padding is masked. The first
+    step keeps only the samples within one step duration before it.
+    """
+    T = len(t)
+    dt_step = step_durations(t)
+    step = np.searchsorted(t, imu_t, side="left")  # t[k-1] < imu_t <= t[k]
+    keep = step < T
+    keep &= (step > 0) | (imu_t > t[0] - dt_step[0])
+    idx = np.nonzero(keep)[0]
+    step = step[idx]
+    w = np.diff(imu_t, prepend=imu_t[0] - (np.median(np.diff(imu_t)) if len(imu_t) > 1 else 0))
+    w = np.minimum(w[idx], max_gap)
+    counts = np.bincount(step, minlength=T)
+    S = max(int(counts.max()) if len(counts) else 0, 1)
+    first = np.cumsum(counts) - counts  # index (in idx) of each step's first sample
+    slot = np.arange(len(idx)) - first[step]
+    samples = np.zeros((T, S, 6))
+    weights = np.zeros((T, S))
+    mask = np.zeros((T, S), dtype=bool)
+    samples[step, slot] = imu[idx]
+    weights[step, slot] = w
+    mask[step, slot] = True
+    return {
+        "imu": torch.from_numpy(samples),
+        "imu_dt": torch.from_numpy(weights),
+        "imu_mask": torch.from_numpy(mask),
+    }
+
+
+def gt_velocity(seq: Sequence) -> np.ndarray:
+    """[T, 3] ground-truth velocity in W at the steps (central differences of the ground truth)."""
+    gt_t, p = seq.gt_t, seq.gt[:, :3]
+    if len(gt_t) < 2:
+        return np.zeros((len(seq.t), 3))
+    v = np.gradient(p, gt_t, axis=0)
+    return np.stack([np.interp(seq.t, gt_t, v[:, i]) for i in range(3)], axis=-1)
 
 
 def first_valid_uls(prep: dict[str, Tensor]) -> int:

@@ -41,6 +41,12 @@ def _model(use_ls=True, **kw):
     return m
 
 
+def _step(model, p0, R0, x):
+    """(p_w, R_w, p_n, R_n) of one step from the pose (p0, R0)."""
+    _, out = model.step(model.initial_state(p0, R0), x)
+    return out["p_w"], out["R_w"], out["p_n"], out["R_n"]
+
+
 def test_graph_structure_and_batching():
     x = _inputs(B=3, M=2, A=5)
     mask = x["mask"]
@@ -74,7 +80,7 @@ def test_step_cases(case, use_ls):
     model = _model(use_ls)
     p0 = torch.randn(2, 3)
     R0 = roma.random_rotmat(2)
-    p, R, p_n, R_n = model.step(p0, R0, x)
+    p, R, p_n, R_n = _step(model, p0, R0, x)
     assert torch.isfinite(p).all() and torch.isfinite(R).all()
     if case == "no_range":
         torch.testing.assert_close(p[0], p0[0])  # no range: the prior is carried forward
@@ -91,7 +97,7 @@ def test_gradients_finite_through_a_rollout():
         batch[key] = torch.stack([s[key] for s in steps], 1)
     batch["mask"][:, 2] = False  # a step without ranges in the middle
     batch["ranges"] = batch["ranges"] * batch["mask"]
-    out = model.rollout(batch, torch.zeros(B, 3), torch.eye(3).expand(B, 3, 3))
+    out = model.rollout(batch, model.initial_state(torch.zeros(B, 3), torch.eye(3).expand(B, 3, 3)))
     loss = (out["p_w"] ** 2).sum() + (out["R_n"] ** 2).sum()
     loss.backward()
     grads = [p.grad for p in model.parameters() if p.grad is not None]
@@ -103,7 +109,7 @@ def test_planar_output_stays_level_at_height():
     x = _inputs(B=2)
     x["planar"] = torch.ones(2, dtype=torch.bool)
     x["height"] = torch.tensor([0.5, 1.5])
-    p, R, _, _ = _model(False).step(torch.zeros(2, 3), torch.eye(3).expand(2, 3, 3), x)
+    p, R, _, _ = _step(_model(False), torch.zeros(2, 3), torch.eye(3).expand(2, 3, 3), x)
     torch.testing.assert_close(p[:, 2], x["height"])
     torch.testing.assert_close(R[:, 2], torch.tensor([[0.0, 0, 1], [0, 0, 1]]))
 
@@ -113,7 +119,7 @@ def test_untrained_model_returns_its_prior():
     m = RangingOdometry(functools.partial(UWBGraphNet, hidden=16, heads=2), use_ls=True)
     x = _inputs(B=2)
     p0, R0 = torch.randn(2, 3), roma.random_rotmat(2)
-    p, R, _, _ = m.step(p0, R0, x)
+    p, R, _, _ = _step(m, p0, R0, x)
     torch.testing.assert_close(p, p0)
     torch.testing.assert_close(R, R0)
 
@@ -128,10 +134,10 @@ def test_nan_in_one_item_leaves_the_others_bit_identical():
     model = _model(True, prior_residual=True, ls_rotation=True)
     x = _inputs(B=3, M=2, A=5, p_mask=1.0)
     p0, R0 = torch.randn(3, 3), roma.random_rotmat(3)
-    ref = model.step(p0, R0, x)
+    ref = _step(model, p0, R0, x)
     bad = dict(x, ranges=x["ranges"].clone())
     bad["ranges"][0, 1, 2] = float("nan")
-    out = model.step(p0, R0, bad)
+    out = _step(model, p0, R0, bad)
     for a, b in zip(ref, out, strict=True):
         assert torch.equal(a[1:], b[1:])
     assert not torch.isfinite(out[0][0]).all()  # the corrupted item itself is not hidden
@@ -141,10 +147,10 @@ def test_values_behind_the_mask_are_never_read():
     model = _model(True, prior_residual=True)
     x = _inputs(B=2, p_mask=0.6)
     p0, R0 = torch.randn(2, 3), roma.random_rotmat(2)
-    ref = model.step(p0, R0, x)
+    ref = _step(model, p0, R0, x)
     junk = dict(
         x, ranges=torch.where(x["mask"], x["ranges"], torch.full_like(x["ranges"], float("nan")))
     )
-    out = model.step(p0, R0, junk)
+    out = _step(model, p0, R0, junk)
     for a, b in zip(ref, out, strict=True):
         assert torch.equal(a, b)

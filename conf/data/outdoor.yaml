@@ -1,0 +1,4 @@
+# `data=outdoor`: the simulated outdoor scene (an alias of data=sim_outdoor).
+defaults:
+  - sim_outdoor
+  - _self_

@@ -1,0 +1,25 @@
+# @package _global_
+# The paper's outdoor scene, simulated (docs/simulator.md): 4 tags / 4 anchors on a 10 m x 4 m
+# rectangle, flights from ~30 m outside the anchors' hull into it. Any variant:
+#   nrio-train experiment=outdoor model=ug|ulsg|ir_ug|ir_ulsg
+defaults:
+  - override /data: sim_outdoor
+  - override /model: ir_ulsg
+windows:
+  window: 32         # 1.6 s of 20 Hz steps per training window
+  stride: 8
+  batch_size: 32
+  val_window: 400    # 20 s validation windows (batched)
+trainer:
+  max_epochs: 12
+module:
+  init_pos_sigma: 0.3
+  init_yaw_sigma_deg: 10.0
+  init_tilt_sigma_deg: 5.0
+  init_uls_prob: 0.3
+model:
+  length_scale: 5.0          # metres: the anchor rectangle is 10 m x 4 m
+  prior_residual: true
+  ls_rotation: true
+baselines:
+  uls_knn: null

@@ -1,0 +1,26 @@
+# @package _global_
+# The paper's tunnel scene, simulated (docs/simulator.md): 4 tags / 36 anchors along a 330 m
+# curved tunnel, ranges within 40 m, NLOS, multipath, anchors switching; the val/test flights
+# have 10 s windows with half of the anchors off. Any variant:
+#   nrio-train experiment=tunnel model=ug|ulsg|ir_ug|ir_ulsg
+defaults:
+  - override /data: sim_tunnel
+  - override /model: ir_ulsg
+windows:
+  window: 32         # 3.2 s of 10 Hz steps per training window
+  stride: 8
+  batch_size: 32
+  val_window: 300    # 30 s validation windows (batched)
+trainer:
+  max_epochs: 12
+module:
+  init_pos_sigma: 0.3        # m: start windows off the truth, as a ULS start is
+  init_yaw_sigma_deg: 10.0
+  init_tilt_sigma_deg: 5.0   # roll/pitch errors the IMU network must live with
+  init_uls_prob: 0.3
+model:
+  length_scale: 10.0         # metres: the anchors in range span ~40 m around the drone
+  prior_residual: true
+  ls_rotation: true
+baselines:
+  uls_knn: null              # fingerprinting is meaningless along a 330 m tunnel
