@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 from collections import defaultdict
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -55,11 +56,13 @@ class Run:
     metrics: dict[str, float] | None
     status: str = "ok"  # ok | failed | missing
     reason: str = ""
+    common: frozenset[str] = frozenset()  # overrides shared by all runs: left out of the label
 
     @property
     def variant(self) -> str:
         name = self.model or "(eval)"
-        return f"{name} {' '.join(self.extras)}" if self.extras else name
+        extras = [e for e in self.extras if e not in self.common]
+        return f"{name} {' '.join(extras)}" if extras else name
 
     @property
     def methods(self) -> list[str]:
@@ -147,6 +150,17 @@ def read_run(path: str | Path, split: str = "test") -> Run:
         if not any(k.startswith(f"{model}/{split}/") for k in metrics):
             status, reason = "missing", f"metrics.json has no {model}/{split}/... figures"
     return Run(path, str(scene), model, seed, extras, metrics, status, reason)
+
+
+def drop_common_overrides(runs: list[Run]) -> list[str]:
+    """Leave the overrides that every run shares (``debug=smoke``, ``threads=1``) out of the
+    variant labels; returns them."""
+    if not runs:
+        return []
+    common = set(runs[0].extras).intersection(*(r.extras for r in runs[1:]))
+    for r in runs:
+        r.common = frozenset(common)
+    return sorted(common)
 
 
 # ------------------------------------------------------------------------------ aggregation
@@ -271,7 +285,7 @@ def table_frame(
                 row = by.get((scene, method, kind))
                 n_max = 0
                 for title, key in key_sets:
-                    col = f"{scene} {title}" if len(scenes) > 1 else title
+                    col = f"{scene} {title}"
                     if row is None:
                         rec[col] = ""
                         continue
@@ -479,7 +493,14 @@ def plot_error_over_time(rows: list[Row], split: str, out: Path) -> Path | None:
                     ax.axvspan(a, b, color=color, alpha=0.15, lw=0, label=None if i else name)
                     shaded.append(name)
             tw = ax.twinx()
-            tw.step(t, labels["num_anchors"].astype(float), "k:", lw=0.8, where="post")
+            tw.step(
+                t,
+                labels["num_anchors"].astype(float),
+                "k:",
+                lw=0.8,
+                where="post",
+                label="anchors in range",
+            )
             tw.set_ylabel("anchors in range")
             tw.set_ylim(bottom=0)
         for label, df in lines:
@@ -488,7 +509,11 @@ def plot_error_over_time(rows: list[Row], split: str, out: Path) -> Path | None:
         ax.set_ylabel("APE xyz [m]")
         ax.set_ylim(bottom=0)
         ax.set_title(f"{scene} / {split} / {seq}")
-        ax.legend(fontsize=8, loc="upper left")
+        handles, names = ax.get_legend_handles_labels()
+        if labels is not None:
+            h2, n2 = tw.get_legend_handles_labels()
+            handles, names = handles + h2, names + n2
+        ax.legend(handles, names, fontsize=8, loc="upper left")
         ax.grid(True, alpha=0.3)
     fig.savefig(out, dpi=110)
     return out
@@ -525,6 +550,7 @@ def compare(
             f"no run directory (with {' or '.join(RUN_MARKERS)}) under {[str(p) for p in paths]}"
         )
     runs = [read_run(d, split) for d in dirs]
+    common = drop_common_overrides(runs)
     rows, conds = aggregate(runs, split, list(metrics))
     t3, t4, wide = table_frame(rows, split, list(metrics), conds, digits)
     out = Path(out)
@@ -540,18 +566,22 @@ def compare(
             p = fn(rows, split, out / f"{name}.png")
             if p is not None:
                 files[name] = p
-    files["md"].write_text(_report_markdown(runs, t3, t4, split, list(metrics), files, out))
+    base = Path(os.path.commonpath([str(Path(p).resolve()) for p in paths]))
+    md = _report_markdown(runs, t3, t4, split, list(metrics), files, base, common)
+    files["md"].write_text(md)
     return Report(runs, rows, conds, t3, t4, wide, files)
 
 
-def _report_markdown(runs, t3, t4, split, metrics, files, out: Path) -> str:
+def _report_markdown(runs, t3, t4, split, metrics, files, base: Path, common) -> str:
     names = ", ".join(METRIC_TITLES.get(m, m) for m in metrics)
     parts = [
-        f"# Comparison of {len(runs)} run(s), split `{split}`",
+        f"# Comparison of {len(runs)} run(s) in {base}, split `{split}`",
         "",
         f"APE RMSE [m] ({names}), no alignment: mean ± sample std over the runs (seeds) of each "
         "variant; n counts runs, and for a baseline its distinct results (a deterministic "
         "baseline gives one).",
+        "",
+        "Overrides of every run: " + (" ".join(f"`{o}`" for o in common) or "none") + ".",
         "",
         "## Table III: all frames",
         "",
@@ -576,7 +606,7 @@ def _report_markdown(runs, t3, t4, split, metrics, files, out: Path) -> str:
         "|---|---|---|---|---|",
     ]
     for r in runs:
-        rel = _rel(r.path, out)
+        rel = _rel(r.path, base)
         status = r.status if not r.reason else f"{r.status}: {r.reason}"
         parts.append(f"| {rel} | {r.scene} | {r.variant} | {r.seed} | {status} |")
     pngs = [k for k in ("ape_box", "trajectories", "error_over_time") if k in files]
@@ -602,7 +632,7 @@ def print_report(report: Report) -> None:
     for title, df in (("Table III", report.table3), ("Table IV", report.table4)):
         if df is None:
             continue
-        table = Table(title=f"{title}: APE RMSE [m], mean ± std over seeds")
+        table = Table(title=f"{title}: APE RMSE \\[m], mean ± std over seeds")
         for c in df.columns:
             table.add_column(
                 str(c), justify="left" if c in ("method", "kind", "status") else "right"
