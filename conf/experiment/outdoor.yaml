@@ -15,7 +15,7 @@ trainer:
 module:
   init_pos_sigma: 0.3
   init_yaw_sigma_deg: 10.0
-  init_tilt_sigma_deg: 5.0
+  init_tilt_sigma_deg: 2.0
   init_uls_prob: 0.3
 model:
   length_scale: 5.0          # metres: the anchor rectangle is 10 m x 4 m

@@ -16,7 +16,7 @@ trainer:
 module:
   init_pos_sigma: 0.3        # m: start windows off the truth, as a ULS start is
   init_yaw_sigma_deg: 10.0
-  init_tilt_sigma_deg: 5.0   # roll/pitch errors the IMU network must live with
+  init_tilt_sigma_deg: 2.0   # roll/pitch errors (an accelerometer levelling in motion)
   init_uls_prob: 0.3
 model:
   length_scale: 10.0         # metres: the anchors in range span ~40 m around the drone

@@ -76,6 +76,48 @@ def principal_axes(
     return points.mean(0), R, spreads
 
 
+class NominalFrameTracker:
+    """The nominal frame step by step (streaming): ``update(in_range)`` -> (center, R).
+
+    The one implementation of the rules above; `nominal_frames` runs it once per run of steps
+    with the same anchor set.
+    """
+
+    def __init__(self, anchors_w: np.ndarray, eps: float = 0.05, order_tol: float = 0.1):
+        self.anchors_w = np.asarray(anchors_w, dtype=np.float64)
+        self.eps, self.order_tol = eps, order_tol
+        self.center = self.anchors_w.mean(0) if len(self.anchors_w) else np.zeros(3)
+        self.R: np.ndarray | None = None
+        self._last: np.ndarray | None = None
+
+    def update(self, in_range: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        in_range = np.asarray(in_range, dtype=bool)
+        if self._last is not None and np.array_equal(in_range, self._last):
+            return self.center, self.R
+        self._last = in_range.copy()
+        pts = self.anchors_w[in_range]
+        R_prev = self.R
+        if len(pts) == 0:
+            c, R = self.center, (np.eye(3) if R_prev is None else R_prev)
+        else:
+            c = pts.mean(0)
+            axes, spreads = _pca_axes(pts, self.eps)
+            if axes is None:
+                R = np.eye(3) if R_prev is None else R_prev
+            else:
+                swap = (
+                    spreads[1] >= self.eps
+                    and (spreads[0] - spreads[1]) < self.order_tol * spreads[0]
+                )
+                cands = _candidates(axes, swap)
+                if R_prev is None:
+                    R = _initial_choice(cands)
+                else:
+                    R = max(cands, key=lambda Q: float(np.trace(R_prev.T @ Q)))
+        self.center, self.R = c, R
+        return c, R
+
+
 def nominal_frames(
     anchors_w: np.ndarray, in_range: np.ndarray, eps: float = 0.05, order_tol: float = 0.1
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -91,7 +133,6 @@ def nominal_frames(
     Returns:
         center [T, 3] (t_N^W) and R [T, 3, 3] (R_N^W; columns are N's axes in W).
     """
-    anchors_w = np.asarray(anchors_w, dtype=np.float64)
     in_range = np.asarray(in_range, dtype=bool)
     T = len(in_range)
     center = np.zeros((T, 3))
@@ -101,26 +142,9 @@ def nominal_frames(
     change = np.flatnonzero(np.any(in_range[1:] != in_range[:-1], axis=1)) + 1
     starts = np.concatenate([[0], change])
     ends = np.concatenate([change, [T]])
-    c_prev = anchors_w.mean(0) if len(anchors_w) else np.zeros(3)
-    R_prev = None
+    tracker = NominalFrameTracker(anchors_w, eps, order_tol)
     for s, e in zip(starts, ends, strict=True):
-        pts = anchors_w[in_range[s]]
-        if len(pts) == 0:
-            c, R = c_prev, (np.eye(3) if R_prev is None else R_prev)
-        else:
-            c = pts.mean(0)
-            axes, spreads = _pca_axes(pts, eps)
-            if axes is None:
-                R = np.eye(3) if R_prev is None else R_prev
-            else:
-                swap = spreads[1] >= eps and (spreads[0] - spreads[1]) < order_tol * spreads[0]
-                cands = _candidates(axes, swap)
-                if R_prev is None:
-                    R = _initial_choice(cands)
-                else:
-                    R = max(cands, key=lambda Q: float(np.trace(R_prev.T @ Q)))
-        center[s:e], rot[s:e] = c, R
-        c_prev, R_prev = c, R
+        center[s:e], rot[s:e] = tracker.update(in_range[s])
     return center, rot
 
 

@@ -33,3 +33,34 @@ def poses_to_pr(poses: Tensor) -> tuple[Tensor, Tensor]:
 
 def pr_to_poses(p: Tensor, R: Tensor) -> Tensor:
     return torch.cat([p, roma.rotmat_to_unitquat(R)], dim=-1)
+
+
+def level_with_gravity(R: Tensor, f_b: Tensor) -> Tensor:
+    """Roll and pitch from the accelerometer, yaw kept: the IMU's coarse alignment.
+
+    Args:
+        R: [..., 3, 3] orientations (B -> W) whose yaw is kept (e.g. the ULS solution).
+        f_b: [..., 3] mean specific force in B over a short, low-dynamics interval (at rest it
+            is gravity's reaction, pointing up: ``f_b = R^T (0, 0, g)``).
+
+    Returns:
+        [..., 3, 3] the orientation whose body vector ``f_b`` points up in W and whose heading
+        (yaw of the x axis) is that of ``R``. Where ``f_b`` is zero, ``R`` is returned.
+    """
+    norm = f_b.norm(dim=-1, keepdim=True)
+    u = f_b / norm.clamp_min(1e-9)
+    up = torch.zeros_like(u)
+    up[..., 2] = 1.0
+    tilt = roma.rotvec_to_rotmat(_rotvec_between(u, up))  # takes u (in B) to up
+    yaw = yaw_of(R) - yaw_of(tilt)
+    out = yaw_rotmat(yaw) @ tilt
+    return torch.where(norm[..., None] > 1e-6, out, R)
+
+
+def _rotvec_between(a: Tensor, b: Tensor) -> Tensor:
+    """Rotation vector of the smallest rotation taking unit vector a to unit vector b."""
+    axis = torch.cross(a, b, dim=-1)
+    s = axis.norm(dim=-1, keepdim=True)
+    c = (a * b).sum(-1, keepdim=True)
+    angle = torch.atan2(s, c)
+    return torch.where(s > 1e-12, axis / s.clamp_min(1e-12) * angle, torch.zeros_like(axis))

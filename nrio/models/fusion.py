@@ -27,7 +27,7 @@ import torch
 from torch import Tensor, nn
 
 from nrio.geometry.nominal import points_n_to_w, points_w_to_n, rotations_w_to_n
-from nrio.geometry.rotations import rotmat_to_6d, yaw_of, yaw_rotmat
+from nrio.geometry.rotations import level_with_gravity, rotmat_to_6d, yaw_of, yaw_rotmat
 from nrio.graphs.builder import build_graphs
 
 STEP_INPUTS = ("n_center", "n_rot", "ranges", "mask", "uls_pos_w", "uls_valid", "uls_R_w")
@@ -99,8 +99,17 @@ class RangingOdometry(nn.Module):
         """The per-step tensors `step` reads (besides the static ones)."""
         return STEP_INPUTS + (IMU_INPUTS if self.uses_imu else ())
 
-    def initial_state(self, p_w: Tensor, R_w: Tensor, v_w: Tensor | None = None) -> State:
-        """The recurrent state before the first step: a pose (and a velocity, default 0)."""
+    def initial_state(
+        self, p_w: Tensor, R_w: Tensor, v_w: Tensor | None = None, f_b: Tensor | None = None
+    ) -> State:
+        """The recurrent state before the first step: a pose (and a velocity, default 0).
+
+        With ``f_b`` [B,3] (the mean specific force of the first step, IR variants) roll and
+        pitch are levelled with gravity and only the yaw of ``R_w`` is kept: a ULS orientation
+        from lever arms of decimetres is too tilted to remove gravity with.
+        """
+        if self.uses_imu and f_b is not None:
+            R_w = level_with_gravity(R_w, f_b)
         state = {"p": p_w, "R": R_w}
         if self.uses_imu:
             state["v"] = torch.zeros_like(p_w) if v_w is None else v_w
@@ -201,6 +210,12 @@ class RangingOdometry(nn.Module):
             R_n=rotations_w_to_n(R_new_w, Rn),
         )
         return new_state, outputs
+
+    @staticmethod
+    def mean_specific_force(imu: Tensor, imu_mask: Tensor) -> Tensor:
+        """[..., 3] mean accelerometer sample of a step from ``imu`` [..., S, 6]."""
+        m = imu_mask.to(imu.dtype)[..., None]
+        return (imu[..., :3] * m).sum(-2) / m.sum(-2).clamp_min(1)
 
     # ---------------------------------------------------------------------------- rollout
     def rollout(

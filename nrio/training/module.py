@@ -11,6 +11,7 @@ import roma
 import torch
 from torch import Tensor
 
+from nrio.geometry.rotations import level_with_gravity
 from nrio.models.fusion import RangingOdometry
 from nrio.training.losses import CombinedLoss
 
@@ -66,14 +67,22 @@ class NRIOModule(L.LightningModule):
 
     # ---------------------------------------------------------------- start of a window
     def initial_state(self, batch: dict[str, Tensor], train: bool) -> dict[str, Tensor]:
-        p0, R0 = self.initial_pose(batch, train)
-        v0 = None
-        if train and self.model.uses_imu and "gt_v_w" in batch:
-            v_gt = batch["gt_v_w"][:, 0]
-            v0 = v_gt + torch.randn_like(v_gt) * self.init_vel_sigma
+        """The state a window starts from. IR variants: a start from ULS has its roll and pitch
+        levelled with the first step's accelerometer (as an online run does); training windows
+        start with a noisy ground-truth velocity, validation windows with the true one (a
+        validation window is a piece of an online run, whose velocity the run would know)."""
+        p0, R0, from_uls = self.initial_pose(batch, train)
+        if not self.model.uses_imu:
+            return self.model.initial_state(p0, R0)
+        f_b = self.model.mean_specific_force(batch["imu"][:, 0], batch["imu_mask"][:, 0])
+        R0 = torch.where(from_uls[:, None, None], level_with_gravity(R0, f_b), R0)
+        v0 = batch["gt_v_w"][:, 0]
+        if train:
+            v0 = v0 + torch.randn_like(v0) * self.init_vel_sigma
         return self.model.initial_state(p0, R0, v0)
 
-    def initial_pose(self, batch: dict[str, Tensor], train: bool) -> tuple[Tensor, Tensor]:
+    def initial_pose(self, batch: dict[str, Tensor], train: bool) -> tuple[Tensor, Tensor, Tensor]:
+        """Start pose (p [B,3], R [B,3,3]) of each window and whether it is the ULS one [B]."""
         p_gt, R_gt = batch["gt_p_w"][:, 0], batch["gt_R_w"][:, 0]
         uls_ok = batch["uls_valid"][:, 0]
         p_uls, R_uls = batch["uls_pos_w"][:, 0], batch["uls_R_w"][:, 0]
@@ -81,6 +90,7 @@ class NRIOModule(L.LightningModule):
             return (
                 torch.where(uls_ok[:, None], p_uls, p_gt),
                 torch.where(uls_ok[:, None, None], R_uls, R_gt),
+                uls_ok,
             )
         B = p_gt.shape[0]
         noise_p = torch.randn_like(p_gt) * self.init_pos_sigma
@@ -94,6 +104,7 @@ class NRIOModule(L.LightningModule):
         return (
             torch.where(use_uls[:, None], p_uls, p0),
             torch.where(use_uls[:, None, None], R_uls, R0),
+            use_uls,
         )
 
     def _forward_loss(self, batch: dict[str, Tensor], train: bool):

@@ -28,8 +28,11 @@ def run_online(
     model.eval()
     model.check_inputs(prep, "the sequence")
     k0 = first_valid_uls(prep)
-    # The start: the first ULS pose, at rest (IR variants).
-    state = model.initial_state(prep["uls_pos_w"][k0][None], prep["uls_R_w"][k0][None])
+    # The start: the first ULS pose (IR variants: levelled with the accelerometer, at rest).
+    f_b = None
+    if model.uses_imu:
+        f_b = model.mean_specific_force(prep["imu"][k0][None], prep["imu_mask"][k0][None])
+    state = model.initial_state(prep["uls_pos_w"][k0][None], prep["uls_R_w"][k0][None], f_b=f_b)
     static = {k: prep[k][None] for k in STATIC_INPUTS}
     T = len(prep["ranges"])
     ps, Rs = torch.empty(T, 3), torch.empty(T, 3, 3)

@@ -1,0 +1,207 @@
+"""On-robot use: a trained model as a streaming localizer, one UWB step at a time.
+
+```python
+from nrio.localizer import Localizer
+loc = Localizer.from_checkpoint("outputs/train/.../checkpoints/best.ckpt", anchors_w, tags_b)
+for t, ranges, imu_t, imu in stream:          # ranges [M, A] (NaN or mask for missing)
+    pose = loc.step(t, ranges, imu_t=imu_t, imu=imu)   # [7]: x y z qx qy qz qw in W
+```
+Per step it does what the offline pipeline does for a whole sequence (`prepare_sequence` +
+`run_online`): the nominal frame from the anchors in range, the ULS prior of that frame, the IMU
+samples since the previous step, then one `RangingOdometry.step`. The same inputs give the same
+poses as `run_online` (tested). Until ULS first solves a frame there is no estimate to start
+from: `step` returns the ULS pose and `valid` is False.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import roma
+import torch
+from hydra.utils import instantiate
+
+from nrio.geometry.nominal import NominalFrameTracker
+from nrio.geometry.rotations import pr_to_poses
+from nrio.lsq.uls import solve_poses
+from nrio.models.fusion import RangingOdometry
+
+CHECKPOINT_KEY = "nrio"  # what NRIOModule adds to its checkpoints: the model's config
+
+
+def load_model(path: str | Path) -> tuple[RangingOdometry, dict]:
+    """The trained model of a checkpoint written by ``nrio-train`` and its saved config."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"checkpoint {path} does not exist")
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as e:  # truncated or not a checkpoint at all
+        raise ValueError(f"checkpoint {path} cannot be read ({type(e).__name__}: {e})") from e
+    info = ckpt.get(CHECKPOINT_KEY) if isinstance(ckpt, dict) else None
+    if not info or "model" not in info:
+        raise ValueError(
+            f"checkpoint {path} has no '{CHECKPOINT_KEY}' entry with the model config "
+            "(was it written by nrio-train?)"
+        )
+    model = instantiate(info["model"])
+    prefix = "model."
+    state = {k[len(prefix) :]: v for k, v in ckpt["state_dict"].items() if k.startswith(prefix)}
+    model.load_state_dict(state)
+    model.eval()
+    return model, info
+
+
+class Localizer:
+    """A streaming estimator around a trained `RangingOdometry`.
+
+    Args:
+        model: the trained model.
+        anchors_w: [A, 3] anchor positions in W; tags_b: [M, 3] tag lever arms in B.
+        planar, height: planar operation at a known body height (as `Meta`).
+        uls: keyword arguments of the ULS prior (`solve_poses`; the training run's
+            ``prior_uls``).
+        first_step_dt: seconds assumed for the first step (default: 1 / the IMU span of it).
+        max_imu_gap: integration weight cap of one IMU sample (as `imu_per_step`).
+    """
+
+    def __init__(
+        self,
+        model: RangingOdometry,
+        anchors_w: np.ndarray,
+        tags_b: np.ndarray,
+        planar: bool = False,
+        height: float | None = None,
+        uls: dict | None = None,
+        first_step_dt: float | None = None,
+        max_imu_gap: float = 0.1,
+    ):
+        self.model = model.eval()
+        self.anchors_w = np.asarray(anchors_w, dtype=np.float64)
+        self.tags_b = np.asarray(tags_b, dtype=np.float64)
+        self.planar, self.height = bool(planar), height
+        self.uls = dict(uls or {})
+        self.first_step_dt, self.max_imu_gap = first_step_dt, max_imu_gap
+        self.dtype = next(model.parameters()).dtype
+        f = self.dtype
+        self._static = {
+            "anchors_w": torch.from_numpy(self.anchors_w).to(f)[None],
+            "tags_b": torch.from_numpy(self.tags_b).to(f)[None],
+            "tag_valid": torch.ones(1, len(self.tags_b), dtype=torch.bool),
+            "planar": torch.tensor([self.planar]),
+            "height": torch.tensor([float(height or 0.0)], dtype=f),
+        }
+        self._anchors_t = torch.from_numpy(self.anchors_w)
+        self._tags_t = torch.from_numpy(self.tags_b)
+        self.reset()
+
+    @classmethod
+    def from_checkpoint(cls, path: str | Path, anchors_w, tags_b, **kw) -> Localizer:
+        model, info = load_model(path)
+        kw.setdefault("uls", info.get("prior_uls") or {})
+        return cls(model, anchors_w, tags_b, **kw)
+
+    def reset(self) -> None:
+        """Forget the past: the next step starts again from ULS."""
+        self.state = None
+        self.valid = False
+        self._t_prev: float | None = None
+        self._imu_t_prev: float | None = None
+        self._tracker = NominalFrameTracker(self.anchors_w)
+
+    # ------------------------------------------------------------------------ one step
+    @torch.no_grad()
+    def step(
+        self,
+        t: float,
+        ranges: np.ndarray,
+        mask: np.ndarray | None = None,
+        imu_t: np.ndarray | None = None,
+        imu: np.ndarray | None = None,
+    ) -> np.ndarray:
+        """The pose [7] (x y z qx qy qz qw, B in W) at time ``t``.
+
+        Args:
+            ranges: [M, A] ranges (m) of this step; mask: [M, A] validity (default: finite
+                positive ranges).
+            imu_t, imu: the IMU samples since the previous step ([n], [n, 6] specific force and
+                rate in B); needed by the IR variants.
+        """
+        ranges = np.asarray(ranges, dtype=np.float64)
+        if mask is None:
+            mask = np.isfinite(ranges) & (ranges > 0)
+        mask = np.asarray(mask, dtype=bool)
+        shape = (len(self.tags_b), len(self.anchors_w))
+        if ranges.shape != shape or mask.shape != shape:
+            raise ValueError(f"ranges and mask must be [tags, anchors] = {shape}")
+        ranges = np.where(mask, ranges, 0.0)
+        f = self.dtype
+        c, Rn = self._tracker.update(mask.any(axis=0))
+        uls = solve_poses(
+            torch.from_numpy(ranges)[None],
+            torch.from_numpy(mask)[None],
+            self._anchors_t,
+            self._tags_t,
+            planar=self.planar,
+            height=self.height,
+            **self.uls,
+        )
+        x = dict(self._static)
+        x.update(
+            n_center=torch.from_numpy(c).to(f)[None],
+            n_rot=torch.from_numpy(Rn).to(f)[None],
+            ranges=torch.from_numpy(ranges).to(f)[None],
+            mask=torch.from_numpy(mask)[None],
+            uls_pos_w=uls.poses[:, :3].to(f),
+            uls_R_w=roma.unitquat_to_rotmat(uls.poses[:, 3:]).to(f),
+            uls_valid=uls.valid,
+        )
+        dt = self._step_dt(t, imu_t)
+        if self.model.uses_imu:
+            x.update(self._imu_inputs(imu_t, imu, dt))
+        self._t_prev = float(t)
+        if self.state is None:
+            if not bool(uls.valid[0]):  # nothing to start from yet
+                return uls.poses[0].double().numpy()
+            f_b = None
+            if self.model.uses_imu:
+                f_b = self.model.mean_specific_force(x["imu"], x["imu_mask"])
+            self.state = self.model.initial_state(x["uls_pos_w"], x["uls_R_w"], f_b=f_b)
+            self.valid = True
+        self.state, _ = self.model.step(self.state, x)
+        pose = pr_to_poses(self.state["p"].double(), self.state["R"].double())[0].numpy()
+        if not np.isfinite(pose).all():
+            raise FloatingPointError(f"{self.model.name}: non-finite pose at t={t}")
+        return pose
+
+    def _step_dt(self, t: float, imu_t: np.ndarray | None) -> float:
+        if self._t_prev is not None:
+            return float(t) - self._t_prev
+        if self.first_step_dt is not None:
+            return float(self.first_step_dt)
+        if imu_t is not None and len(imu_t) > 1:
+            return float(imu_t[-1] - imu_t[0]) * len(imu_t) / (len(imu_t) - 1)
+        return 0.1
+
+    def _imu_inputs(self, imu_t, imu, dt: float) -> dict[str, torch.Tensor]:
+        f = self.dtype
+        if imu is None or imu_t is None or len(imu_t) == 0:  # no sample: a masked empty slot
+            samples, weights, mask = np.zeros((1, 6)), np.zeros(1), np.zeros(1, dtype=bool)
+        else:
+            imu_t = np.asarray(imu_t, dtype=np.float64).reshape(-1)
+            samples = np.asarray(imu, dtype=np.float64).reshape(len(imu_t), 6)
+            if self._imu_t_prev is None:
+                first = np.median(np.diff(imu_t)) if len(imu_t) > 1 else 0.0
+                prev = imu_t[0] - first
+            else:
+                prev = self._imu_t_prev
+            weights = np.minimum(np.diff(imu_t, prepend=prev), self.max_imu_gap)
+            mask = np.ones(len(imu_t), dtype=bool)
+            self._imu_t_prev = float(imu_t[-1])
+        return {
+            "imu": torch.from_numpy(samples).to(f)[None],
+            "imu_dt": torch.from_numpy(weights).to(f)[None],
+            "imu_mask": torch.from_numpy(mask)[None],
+            "step_dt": torch.tensor([dt], dtype=f),
+        }
