@@ -2,9 +2,9 @@
 
 A run directory is one that holds ``metrics.json``, ``config.yaml`` or ``.hydra/config.yaml``
 (``nrio-train`` and ``nrio-eval`` write them; a multirun directory holds one per job). Runs are
-grouped by scene (the ``experiment`` choice, else the ``data`` choice) and variant (the model's
-name plus the run's command-line overrides other than ``seed``, ``model``, ``experiment`` and
-``hydra...``); each group's figures are the mean and sample standard deviation over its runs
+grouped by scene (the ``experiment`` override, else the ``data`` override, else Hydra's
+``experiment`` choice) and variant (the model's name plus the run's command-line overrides other
+than ``seed``, ``model``, ``experiment``, ``hydra...`` and those that all runs share); each group's figures are the mean and sample standard deviation over its runs
 (seeds). The baselines evaluated in every run (``uls``, ``uls_calib``, ...) are rows too: runs
 that give them identical figures (same data, deterministic method) count once.
 
@@ -139,10 +139,10 @@ def read_run(path: str | Path, split: str = "test") -> Run:
         seed = None if seed is None else int(seed)
     except (TypeError, ValueError):
         seed = None
-    if "experiment" in ov or choices.get("experiment"):
-        scene = ov.get("experiment") or choices["experiment"]
-    else:
-        scene = ov.get("data") or choices.get("data") or "-"
+    # The scene: the experiment named on the command line, else the data named there, else
+    # Hydra's choices (the default experiment).
+    scene = ov.get("experiment") or ov.get("data") or choices.get("experiment")
+    scene = scene or choices.get("data") or "-"
     extras = tuple(
         sorted(o for o in overrides if _is_grouping(o) and not o.startswith(f"data={scene}"))
     )
