@@ -3,9 +3,11 @@
 A sequence is a directory with anchors.csv, tags.csv, ranges.csv and optionally imu.csv,
 groundtruth.csv and meta.yaml (any CSV may also be gzipped: ``ranges.csv.gz``). A dataset is a
 directory of sequence directories. Every problem found is raised as a `DataFormatError` that
-names the file, the line and the column. Parsed sequences are cached as ``.npz`` (keyed by the
-files' sizes and modification times) so that a large sequence loads in milliseconds the second
-time.
+names the file, the line and the column; with ``on_invalid="drop"`` invalid range values
+(NaN/inf, negative, zero, implausible) and duplicated measurements are dropped instead, and
+counted in the `DataReport` logged at load. Parsed sequences are cached as ``.npz`` (keyed by
+the files' sizes and modification times) so that a large sequence loads in milliseconds the
+second time.
 """
 
 from __future__ import annotations
@@ -22,9 +24,10 @@ import pandas as pd
 import yaml
 
 from nrio.data.errors import DataFormatError
+from nrio.data.report import DataReport
 from nrio.data.sequence import Meta, Sequence
 
-CACHE_VERSION = 1
+CACHE_VERSION = 2
 ANCHOR_COLUMNS = ["anchor_id", "x", "y", "z"]
 TAG_COLUMNS = ["tag_id", "x", "y", "z"]
 RANGE_COLUMNS = ["t", "tag_id", "anchor_id", "range"]
@@ -32,6 +35,8 @@ IMU_COLUMNS = ["t", "ax", "ay", "az", "wx", "wy", "wz"]
 GT_COLUMNS = ["t", "x", "y", "z", "qx", "qy", "qz", "qw"]
 FILES = ("anchors", "tags", "ranges", "imu", "groundtruth")
 MAX_PLAUSIBLE_RANGE = 1000.0  # metres: UWB two-way ranging never reaches this far
+ON_INVALID = ("error", "drop")
+GT_COVER_TOL = 1e-6  # seconds: ground truth must span the range steps (as interpolation needs)
 
 
 # --------------------------------------------------------------------------- reading
@@ -44,8 +49,19 @@ def find_file(seq_dir: Path, stem: str) -> Path | None:
     return None
 
 
-def read_table(path: Path, columns: list[str], id_columns: tuple[str, ...] = ()) -> pd.DataFrame:
-    """Read one CSV, checking the header, emptiness and that numeric columns are numeric."""
+def read_table(
+    path: Path,
+    columns: list[str],
+    id_columns: tuple[str, ...] = (),
+    nonfinite_ok: tuple[str, ...] = (),
+) -> pd.DataFrame:
+    """Read one CSV, checking the header, emptiness and that numeric columns are numeric.
+
+    Args:
+        id_columns: columns read as stripped, non-empty strings.
+        nonfinite_ok: numeric columns that may hold NaN/inf/empty cells (the caller deals with
+            them); every other numeric value must be finite.
+    """
     try:
         df = pd.read_csv(
             path, dtype={c: str for c in id_columns}, skipinitialspace=True, skip_blank_lines=False
@@ -63,23 +79,32 @@ def read_table(path: Path, columns: list[str], id_columns: tuple[str, ...] = ())
     extra = [c for c in df.columns if c not in columns]
     if extra:
         warnings.warn(f"{path}: ignoring extra column(s) {extra}", stacklevel=3)
-    df = df[columns]
+    df = df[columns].copy()
     if len(df) == 0:
         raise DataFormatError(path, "file has a header but no rows")
     for c in columns:
         col = df[c]
         if c in id_columns:
-            bad = col.isna() | (col.str.strip() == "")
+            # Strip the few distinct ids, not every row (hundreds of thousands of them).
+            codes, uniq = pd.factorize(col)
+            stripped = np.array([str(u).strip() for u in uniq] + [""], dtype=object)
+            bad = stripped[codes] == ""  # code -1 (missing) picks the trailing ""
             if bad.any():
                 raise DataFormatError(path, "empty id", line=_line(bad), column=c)
-            df[c] = col.str.strip()
+            df[c] = stripped[codes]
             continue
         if not pd.api.types.is_numeric_dtype(col):
             num = pd.to_numeric(col, errors="coerce")
             bad = num.isna() & col.notna()
-            raise DataFormatError(
-                path, f"non-numeric value {col[bad].iloc[0]!r}", line=_line(bad), column=c
-            )
+            if c in nonfinite_ok:  # "inf", "nan" spelled out are numbers too
+                bad &= ~col.astype(str).str.strip().str.lower().isin(_NONFINITE_WORDS)
+            if bad.any():
+                raise DataFormatError(
+                    path, f"non-numeric value {col[bad].iloc[0]!r}", line=_line(bad), column=c
+                )
+            df[c] = col = num
+        if c in nonfinite_ok:
+            continue
         values = col.to_numpy(dtype=np.float64)
         bad = ~np.isfinite(values)
         if bad.any():
@@ -87,6 +112,9 @@ def read_table(path: Path, columns: list[str], id_columns: tuple[str, ...] = ())
             what = "missing value" if np.isnan(values[i]) else f"non-finite value {values[i]}"
             raise DataFormatError(path, what, line=i + 2, column=c)
     return df
+
+
+_NONFINITE_WORDS = {"nan", "inf", "-inf", "+inf", "infinity", "-infinity", ""}
 
 
 def _line(bad) -> int:
@@ -100,7 +128,7 @@ def _read_points(path: Path, id_col: str, columns: list[str]) -> tuple[list[str]
     dup = df[id_col].duplicated()
     if dup.any():
         raise DataFormatError(path, f"duplicated id {ids[_line(dup) - 2]!r}", _line(dup), id_col)
-    return ids, df[["x", "y", "z"]].to_numpy(dtype=np.float64)
+    return ids, df[["x", "y", "z"]].to_numpy(dtype=np.float64, copy=True)
 
 
 def _check_times(path: Path, t: np.ndarray, strict: bool) -> None:
@@ -114,54 +142,89 @@ def _check_times(path: Path, t: np.ndarray, strict: bool) -> None:
         )
 
 
-def _read_ranges(path: Path, tag_ids: list[str], anchor_ids: list[str]):
-    df = read_table(path, RANGE_COLUMNS, id_columns=("tag_id", "anchor_id"))
+def _read_ranges(
+    path: Path,
+    tag_ids: list[str],
+    anchor_ids: list[str],
+    on_invalid: str = "error",
+    report: DataReport | None = None,
+):
+    report = report if report is not None else DataReport()
+    drop = on_invalid == "drop"
+    df = read_table(
+        path, RANGE_COLUMNS, id_columns=("tag_id", "anchor_id"), nonfinite_ok=("range",)
+    )
     t = df["t"].to_numpy(dtype=np.float64)
     _check_times(path, t, strict=False)
-    r = df["range"].to_numpy(dtype=np.float64)
-    for bad, what in (
-        (r < 0, "negative range"),
-        (r == 0, "zero range (omit the row when there is no measurement)"),
-        (r > MAX_PLAUSIBLE_RANGE, f"implausible range (> {MAX_PLAUSIBLE_RANGE:g} m)"),
-    ):
-        if bad.any():
-            i = int(np.argmax(bad))
-            raise DataFormatError(path, f"{what}: {r[i]!r}", line=i + 2, column="range")
     tag_idx = _index_ids(path, df["tag_id"], tag_ids, "tag_id", "tags")
     anc_idx = _index_ids(path, df["anchor_id"], anchor_ids, "anchor_id", "anchors")
-    steps, k = np.unique(t, return_inverse=True)
-    flat = (k * len(tag_ids) + tag_idx) * len(anchor_ids) + anc_idx
+    r = df["range"].to_numpy(dtype=np.float64)
+    report.range_rows = len(r)
+    finite = np.isfinite(r)
+    keep = np.ones(len(r), dtype=bool)
+    for bad, what in (
+        (np.isnan(r), "missing range value (NaN or empty)"),
+        (np.isinf(r), "non-finite range"),
+        (finite & (r < 0), "negative range"),
+        (r == 0, "zero range (omit the row when there is no measurement)"),
+        (finite & (r > MAX_PLAUSIBLE_RANGE), f"implausible range (> {MAX_PLAUSIBLE_RANGE:g} m)"),
+    ):
+        if bad.any():
+            if not drop:
+                i = int(np.argmax(bad))
+                raise DataFormatError(path, f"{what}: {r[i]!r}", line=i + 2, column="range")
+            report.drop(what, bad)
+            keep &= ~bad
+    steps, k = np.unique(t[keep], return_inverse=True)
+    flat = (k * len(tag_ids) + tag_idx[keep]) * len(anchor_ids) + anc_idx[keep]
     order = np.argsort(flat, kind="stable")
     dup = np.zeros(len(flat), dtype=bool)
-    dup[order[1:]] = flat[order[1:]] == flat[order[:-1]]
+    dup[order[1:]] = flat[order[1:]] == flat[order[:-1]]  # all but the first of each
     if dup.any():
-        i = int(np.argmax(dup))
+        rows = np.flatnonzero(keep)
+        if not drop:
+            i = int(rows[np.argmax(dup)])
+            raise DataFormatError(
+                path,
+                f"duplicated measurement (t={t[i]!r}, tag {df['tag_id'].iloc[i]!r}, "
+                f"anchor {df['anchor_id'].iloc[i]!r})",
+                line=i + 2,
+            )
+        bad_rows = np.zeros(len(r), dtype=bool)
+        bad_rows[rows[dup]] = True
+        report.drop("duplicated measurement (kept the first)", bad_rows)
+        flat = flat[~dup]
+        r_keep = r[keep][~dup]
+    else:
+        r_keep = r[keep]
+    if len(r_keep) == 0:
         raise DataFormatError(
-            path,
-            f"duplicated measurement (t={t[i]!r}, tag {df['tag_id'].iloc[i]!r}, "
-            f"anchor {df['anchor_id'].iloc[i]!r})",
-            line=i + 2,
+            path, f"no valid range left: all {len(r)} rows dropped ({report.dropped})"
         )
+    # Steps come from the kept rows only: a step whose rows were all dropped is no step.
     shape = (len(steps), len(tag_ids), len(anchor_ids))
     ranges = np.zeros(shape)
     mask = np.zeros(shape, dtype=bool)
-    ranges.reshape(-1)[flat] = r
+    ranges.reshape(-1)[flat] = r_keep
     mask.reshape(-1)[flat] = True
+    report.steps, report.measurements = len(steps), len(r_keep)
     return steps, ranges, mask
 
 
 def _index_ids(path: Path, col: pd.Series, ids: list[str], column: str, table: str) -> np.ndarray:
+    codes, uniq = pd.factorize(col)  # a handful of distinct ids: look those up, not every row
     lookup = {a: i for i, a in enumerate(ids)}
-    idx = col.map(lookup)
-    bad = idx.isna()
+    lut = np.array([lookup.get(u, -1) for u in uniq] + [-1], dtype=np.int64)
+    idx = lut[codes]
+    bad = idx < 0
     if bad.any():
         raise DataFormatError(
             path,
-            f"unknown {column} {col[bad].iloc[0]!r} (not in {table}.csv: {ids})",
+            f"unknown {column} {col.iloc[int(np.argmax(bad))]!r} (not in {table}.csv: {ids})",
             line=_line(bad),
             column=column,
         )
-    return idx.to_numpy(dtype=np.int64)
+    return idx
 
 
 def _read_meta(seq_dir: Path) -> Meta:
@@ -181,7 +244,10 @@ def _read_meta(seq_dir: Path) -> Meta:
     return Meta.from_dict(d)
 
 
-def _parse_sequence(seq_dir: Path, name: str) -> Sequence:
+def _parse_sequence(
+    seq_dir: Path, name: str, on_invalid: str = "error"
+) -> tuple[Sequence, DataReport]:
+    report = DataReport(source=str(seq_dir))
     required = {}
     for stem in ("anchors", "tags", "ranges"):
         p = find_file(seq_dir, stem)
@@ -190,20 +256,21 @@ def _parse_sequence(seq_dir: Path, name: str) -> Sequence:
         required[stem] = p
     anchor_ids, anchors = _read_points(required["anchors"], "anchor_id", ANCHOR_COLUMNS)
     tag_ids, tags = _read_points(required["tags"], "tag_id", TAG_COLUMNS)
-    t, ranges, mask = _read_ranges(required["ranges"], tag_ids, anchor_ids)
+    t, ranges, mask = _read_ranges(required["ranges"], tag_ids, anchor_ids, on_invalid, report)
     kw = {}
     p = find_file(seq_dir, "imu")
     if p is not None:
         df = read_table(p, IMU_COLUMNS)
-        kw["imu_t"] = df["t"].to_numpy(dtype=np.float64)
+        kw["imu_t"] = df["t"].to_numpy(dtype=np.float64, copy=True)
         _check_times(p, kw["imu_t"], strict=True)
-        kw["imu"] = df[IMU_COLUMNS[1:]].to_numpy(dtype=np.float64)
+        kw["imu"] = df[IMU_COLUMNS[1:]].to_numpy(dtype=np.float64, copy=True)
+        report.check_imu(kw["imu_t"], t)
     p = find_file(seq_dir, "groundtruth")
     if p is not None:
         df = read_table(p, GT_COLUMNS)
-        kw["gt_t"] = df["t"].to_numpy(dtype=np.float64)
+        kw["gt_t"] = df["t"].to_numpy(dtype=np.float64, copy=True)
         _check_times(p, kw["gt_t"], strict=True)
-        gt = df[GT_COLUMNS[1:]].to_numpy(dtype=np.float64)
+        gt = df[GT_COLUMNS[1:]].to_numpy(dtype=np.float64, copy=True)
         norm = np.linalg.norm(gt[:, 3:], axis=1)
         bad = np.abs(norm - 1.0) > 1e-3
         if bad.any():
@@ -214,9 +281,22 @@ def _parse_sequence(seq_dir: Path, name: str) -> Sequence:
         # Renormalise only rows that need it, so that written data reads back bit-exact.
         fix = np.abs(norm - 1.0) > 1e-12
         gt[fix, 3:] /= norm[fix, None]
+        gt_t = kw["gt_t"]
+        if t[0] < gt_t[0] - GT_COVER_TOL or t[-1] > gt_t[-1] + GT_COVER_TOL:
+            outside = int(((t < gt_t[0] - GT_COVER_TOL) | (t > gt_t[-1] + GT_COVER_TOL)).sum())
+            raise DataFormatError(
+                p,
+                f"ground truth spans [{gt_t[0]!r}, {gt_t[-1]!r}] s but {outside} range step(s) lie "
+                f"outside it (steps span [{t[0]!r}, {t[-1]!r}] s); trim ranges.csv to the "
+                "ground truth, or drop this file to use the sequence for prediction only",
+                column="t",
+            )
         kw["gt"] = gt
+        report.gt_samples = len(gt_t)
     meta = _read_meta(seq_dir)
-    return Sequence(name, anchor_ids, anchors, tag_ids, tags, t, ranges, mask, meta=meta, **kw)
+    seq = Sequence(name, anchor_ids, anchors, tag_ids, tags, t, ranges, mask, meta=meta, **kw)
+    report.check_anchors(anchors, planar=meta.planar)
+    return seq, report
 
 
 # ----------------------------------------------------------------------------- cache
@@ -224,8 +304,8 @@ def _cache_dir() -> Path:
     return Path(os.environ.get("NRIO_CACHE_DIR", Path.home() / ".cache" / "nrio" / "sequences"))
 
 
-def _signature(seq_dir: Path) -> str:
-    parts = [str(seq_dir.resolve()), str(CACHE_VERSION)]
+def _signature(seq_dir: Path, on_invalid: str = "error") -> str:
+    parts = [str(seq_dir.resolve()), str(CACHE_VERSION), on_invalid]
     for p in sorted(seq_dir.iterdir()):
         if p.is_file():
             st = p.stat()
@@ -233,15 +313,16 @@ def _signature(seq_dir: Path) -> str:
     return hashlib.sha1("|".join(parts).encode()).hexdigest()
 
 
-def _cache_load(path: Path, name: str) -> Sequence | None:
+def _cache_load(path: Path, name: str) -> tuple[Sequence, DataReport] | None:
     try:
         with np.load(path, allow_pickle=False) as z:
             d = {k: z[k] for k in z.files}
-    except (OSError, ValueError, EOFError):
+        meta = Meta.from_dict(yaml.safe_load(str(d.pop("meta"))))
+        report = DataReport.from_dict(yaml.safe_load(str(d.pop("report"))))
+    except (OSError, ValueError, EOFError, KeyError, TypeError, yaml.YAMLError):
         return None  # absent or corrupt cache: parse the CSVs again
-    meta = Meta.from_dict(yaml.safe_load(str(d.pop("meta"))))
     kw = {k: d[k] for k in ("imu_t", "imu", "gt_t", "gt") if k in d}
-    return Sequence(
+    seq = Sequence(
         name,
         d["anchor_ids"].tolist(),
         d["anchors_w"],
@@ -253,9 +334,10 @@ def _cache_load(path: Path, name: str) -> Sequence | None:
         meta=meta,
         **kw,
     )
+    return seq, report
 
 
-def _cache_save(path: Path, seq: Sequence) -> None:
+def _cache_save(path: Path, seq: Sequence, report: DataReport) -> None:
     arrays = dict(
         anchor_ids=np.array(seq.anchor_ids),
         anchors_w=seq.anchors_w,
@@ -265,6 +347,7 @@ def _cache_save(path: Path, seq: Sequence) -> None:
         ranges=seq.ranges,
         mask=seq.mask,
         meta=np.array(yaml.safe_dump(seq.meta.to_dict())),
+        report=np.array(yaml.safe_dump(report.to_dict())),
     )
     for k in ("imu_t", "imu", "gt_t", "gt"):
         if getattr(seq, k) is not None:
@@ -278,31 +361,47 @@ def _cache_save(path: Path, seq: Sequence) -> None:
         warnings.warn(f"could not write the sequence cache {path}: {e}", stacklevel=3)
 
 
-def read_sequence(seq_dir: str | Path, name: str | None = None, cache: bool = True) -> Sequence:
-    """Read one sequence directory of the generic format.
+def read_sequence(
+    seq_dir: str | Path, name: str | None = None, cache: bool = True, on_invalid: str = "error"
+) -> Sequence:
+    """Read one sequence directory of the generic format and log its `DataReport`.
 
     Args:
         seq_dir: the sequence directory.
         name: the sequence name (default: the directory name).
         cache: use and refresh the binary cache (``$NRIO_CACHE_DIR``, default
             ``~/.cache/nrio/sequences``).
+        on_invalid: ``"error"`` (default): an invalid range value (NaN/inf, negative, zero,
+            > 1 km) or a duplicated measurement is a `DataFormatError`; ``"drop"``: such rows
+            are dropped and counted in the report.
 
     Raises:
         DataFormatError: naming the file, line and column of the first problem found.
     """
+    seq, report = read_sequence_report(seq_dir, name=name, cache=cache, on_invalid=on_invalid)
+    report.log()
+    return seq
+
+
+def read_sequence_report(
+    seq_dir: str | Path, name: str | None = None, cache: bool = True, on_invalid: str = "error"
+) -> tuple[Sequence, DataReport]:
+    """`read_sequence` without logging: the sequence and its `DataReport`."""
+    if on_invalid not in ON_INVALID:
+        raise ValueError(f"on_invalid must be one of {ON_INVALID}, got {on_invalid!r}")
     seq_dir = Path(seq_dir)
     name = name or seq_dir.name
     if not seq_dir.is_dir():
         raise DataFormatError(seq_dir, "sequence directory not found")
     if cache:
-        path = _cache_dir() / f"{_signature(seq_dir)}.npz"
-        seq = _cache_load(path, name)
-        if seq is not None:
-            return seq
-    seq = _parse_sequence(seq_dir, name)
+        path = _cache_dir() / f"{_signature(seq_dir, on_invalid)}.npz"
+        hit = _cache_load(path, name)
+        if hit is not None:
+            return hit
+    seq, report = _parse_sequence(seq_dir, name, on_invalid)
     if cache:
-        _cache_save(path, seq)
-    return seq
+        _cache_save(path, seq, report)
+    return seq, report
 
 
 # ----------------------------------------------------------------------------- writing
@@ -358,11 +457,14 @@ def write_sequence(seq: Sequence, seq_dir: str | Path, compress: bool = False) -
 _SLICE = re.compile(r"^(?P<name>[^\[\]]+)\[(?P<start>[0-9.]*):(?P<stop>[0-9.]*)\]$")
 
 
-def read_split(root: str | Path, specs: list[str], cache: bool = True) -> list[Sequence]:
+def read_split(
+    root: str | Path, specs: list[str], cache: bool = True, on_invalid: str = "error"
+) -> list[Sequence]:
     """Read the sequences of one split of a dataset directory.
 
     Each spec is a sequence directory name, optionally with a fractional slice of its steps:
     ``"fast"``, ``"fast[0:0.85]"`` (the first 85 %), ``"fast[0.85:]"`` (the rest).
+    ``on_invalid`` is passed to `read_sequence`.
     """
     root = Path(root)
     if not root.is_dir():
@@ -372,7 +474,7 @@ def read_split(root: str | Path, specs: list[str], cache: bool = True) -> list[S
         spec = str(spec).strip()
         m = _SLICE.match(spec)
         name = m["name"] if m else spec
-        seq = read_sequence(root / name, name=name, cache=cache)
+        seq = read_sequence(root / name, name=name, cache=cache, on_invalid=on_invalid)
         if m:
             start = float(m["start"]) if m["start"] else 0.0
             stop = float(m["stop"]) if m["stop"] else 1.0

@@ -91,8 +91,35 @@ class Sequence:
             self.gt_t = np.asarray(self.gt_t, dtype=np.float64).reshape(-1)
             self.gt = np.asarray(self.gt, dtype=np.float64)
             _check_shape("gt", self.gt, (len(self.gt_t), 7))
+        self._check_values()
         # Invalid entries carry 0 so that no NaN can leak into arithmetic downstream.
         self.ranges = np.where(self.mask, self.ranges, 0.0)
+
+    def _check_values(self) -> None:
+        """No NaN/inf where data are used, times strictly increasing, valid ranges positive."""
+        where = f"sequence {self.name!r}"
+        for key in ("anchors_w", "tags_b", "t", "imu_t", "imu", "gt_t", "gt"):
+            v = getattr(self, key)
+            if v is not None and not np.isfinite(v).all():
+                i = np.unravel_index(int(np.argmax(~np.isfinite(v))), v.shape)
+                raise ValueError(f"{where}: {key} has a non-finite value at index {tuple(i)}")
+        for key in ("t", "imu_t", "gt_t"):
+            v = getattr(self, key)
+            if v is not None and len(v) > 1 and not (np.diff(v) > 0).all():
+                i = int(np.argmax(np.diff(v) <= 0)) + 1
+                raise ValueError(
+                    f"{where}: {key} is not strictly increasing at index {i} "
+                    f"({v[i - 1]!r} then {v[i]!r})"
+                )
+        r = self.ranges[self.mask]
+        bad = ~(np.isfinite(r) & (r > 0))
+        if bad.any():
+            k, i, j = (int(x[np.argmax(bad)]) for x in np.nonzero(self.mask))
+            raise ValueError(
+                f"{where}: valid range at step {k}, tag {self.tag_ids[i]!r}, anchor "
+                f"{self.anchor_ids[j]!r} is {self.ranges[k, i, j]!r} (must be finite and > 0; "
+                "mark a missing measurement with mask False)"
+            )
 
     # ------------------------------------------------------------------ sizes
     @property
