@@ -9,13 +9,17 @@ naming the key::
 
     ConfigError: windows.window: expected an integer, got 'abc' (str)
 
-The schemas are dataclasses: field types give the expected type (``X | None``: may be null) and
-``metadata={"check": ...}`` an optional range check.
+The schemas are dataclasses built from the signatures of the constructors the sections feed
+(``WindowDataModule``, ``NRIOModule``, ``AnchorDropout``, ``RangeNoise``), so they follow those
+signatures: annotations give the expected type (``X | None``: may be null) and `CHECKS` the
+range of known keys.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
+import inspect
 import math
 import types
 import typing
@@ -44,45 +48,77 @@ def _f(default: Any, check: tuple | None = None):
     return field(default=default, metadata={"check": check} if check else {})
 
 
-@dataclass
-class WindowsSchema:
-    """``windows``: the datamodule (datamodules.WindowDataModule)."""
-
-    window: int = _f(16, _POSITIVE)
-    stride: int = _f(8, _POSITIVE)
-    batch_size: int = _f(64, _POSITIVE)
-    val_window: int | None = _f(64, _POSITIVE)
-    num_workers: int = _f(0, _NONNEG)
-
-
-@dataclass
-class ModuleSchema:
-    """``module``: keyword arguments of nrio.training.module.NRIOModule."""
-
-    init_pos_sigma: float = _f(0.05, _NONNEG)
-    init_yaw_sigma_deg: float = _f(3.0, _NONNEG)
-    init_uls_prob: float = _f(0.3, _PROB)
-    init_vel_sigma: float = _f(0.1, _NONNEG)
-    tbptt: int | None = _f(None, _POSITIVE)
-
-
-@dataclass
-class AnchorDropoutSchema:
-    p: float = _f(0.1, _PROB)
-    p_measurement: float = _f(0.02, _PROB)
+# Range checks by key; the keys and their types come from the constructors' signatures, so a
+# new keyword argument of NRIOModule (say) is known here as soon as it exists.
+CHECKS: dict[str, dict[str, tuple]] = {
+    "windows": {
+        "window": _POSITIVE,
+        "stride": _POSITIVE,
+        "batch_size": _POSITIVE,
+        "val_window": _POSITIVE,
+        "num_workers": _NONNEG,
+    },
+    "module": {
+        "init_pos_sigma": _NONNEG,
+        "init_yaw_sigma_deg": _NONNEG,
+        "init_tilt_sigma_deg": _NONNEG,
+        "init_uls_prob": _PROB,
+        "init_vel_sigma": _NONNEG,
+        "tbptt": _POSITIVE,
+    },
+    "augment.anchor_dropout": {"p": _PROB, "p_measurement": _PROB},
+    "augment.range_noise": {"sigma": _NONNEG},
+}
 
 
-@dataclass
-class RangeNoiseSchema:
-    sigma: float = _f(0.02, _NONNEG)
+def schema_from_signature(fn, name: str, skip: tuple[str, ...] = (), checks=None) -> type:
+    """A dataclass schema of the keyword arguments of ``fn`` (types from its annotations)."""
+    checks = checks or {}
+    hints = typing.get_type_hints(fn)
+    fields = []
+    for p in inspect.signature(fn).parameters.values():
+        if p.name in ("self", *skip) or p.kind in (p.VAR_POSITIONAL, p.VAR_KEYWORD):
+            continue
+        meta = {"check": checks[p.name]} if p.name in checks else {}
+        fields.append((p.name, hints.get(p.name, Any), field(default=None, metadata=meta)))
+    return dataclasses.make_dataclass(name, fields)
 
 
-@dataclass
-class AugmentSchema:
-    """``augment``: each entry may be null (off)."""
+@functools.cache
+def section_schemas() -> dict[str, tuple[type, bool]]:
+    """name -> (schema, unknown keys are errors), built from the constructors the keys feed."""
+    from datamodules import WindowDataModule
+    from nrio.training.augment import AnchorDropout, RangeNoise
+    from nrio.training.module import NRIOModule
 
-    anchor_dropout: AnchorDropoutSchema | None = None
-    range_noise: RangeNoiseSchema | None = None
+    windows = schema_from_signature(
+        WindowDataModule.__init__, "WindowsSchema", ("data", "uls", "seed"), CHECKS["windows"]
+    )
+    module = schema_from_signature(
+        NRIOModule.__init__,
+        "ModuleSchema",
+        ("model", "loss", "optimizer", "scheduler", "augment", "config"),
+        CHECKS["module"],
+    )
+    dropout = schema_from_signature(
+        AnchorDropout.__init__, "AnchorDropoutSchema", (), CHECKS["augment.anchor_dropout"]
+    )
+    noise = schema_from_signature(
+        RangeNoise.__init__, "RangeNoiseSchema", (), CHECKS["augment.range_noise"]
+    )
+    augment = dataclasses.make_dataclass(
+        "AugmentSchema",
+        [
+            ("anchor_dropout", dropout | None, field(default=None)),
+            ("range_noise", noise | None, field(default=None)),
+        ],
+    )
+    return {
+        "windows": (windows, True),
+        "module": (module, True),
+        "augment": (augment, True),
+        "trainer": (TrainerSchema, False),
+    }
 
 
 @dataclass
@@ -101,14 +137,6 @@ class TopSchema:
     ckpt_path: str | None = None
 
 
-SECTIONS: dict[str, tuple[type, bool]] = {  # name -> (schema, unknown keys are errors)
-    "windows": (WindowsSchema, True),
-    "module": (ModuleSchema, True),
-    "augment": (AugmentSchema, True),
-    "trainer": (TrainerSchema, False),
-}
-
-
 def validate_config(cfg: DictConfig | Mapping) -> None:
     """Check the main keys of a composed training config.
 
@@ -116,7 +144,7 @@ def validate_config(cfg: DictConfig | Mapping) -> None:
         ConfigError: naming the first offending key (dotted path), what was expected and what
             was found.
     """
-    for key, (schema, strict) in SECTIONS.items():
+    for key, (schema, strict) in section_schemas().items():
         value = _get(cfg, key)
         if value is None:
             continue
