@@ -191,11 +191,7 @@ class Localizer:
         else:
             imu_t = np.asarray(imu_t, dtype=np.float64).reshape(-1)
             samples = np.asarray(imu, dtype=np.float64).reshape(len(imu_t), 6)
-            if self._imu_t_prev is None:
-                first = np.median(np.diff(imu_t)) if len(imu_t) > 1 else 0.0
-                prev = imu_t[0] - first
-            else:
-                prev = self._imu_t_prev
+            prev = imu_t[0] if self._imu_t_prev is None else self._imu_t_prev
             weights = np.minimum(np.diff(imu_t, prepend=prev), self.max_imu_gap)
             mask = np.ones(len(imu_t), dtype=bool)
             self._imu_t_prev = float(imu_t[-1])

@@ -16,7 +16,7 @@ from pathlib import Path
 import lightning as L
 import torch
 from hydra.utils import instantiate
-from lightning.pytorch.callbacks import ProgressBar
+from lightning.pytorch.callbacks import LearningRateMonitor, ProgressBar
 from omegaconf import DictConfig, OmegaConf, open_dict
 
 from nrio.cli._hydra import hydra_entry
@@ -77,12 +77,23 @@ def build(cfg: DictConfig):
     if cfg.augment.get("range_noise"):
         augment.append(RangeNoise(**cfg.augment.range_noise))
     module = NRIOModule(
-        model, instantiate(cfg.loss), instantiate(cfg.optimizer), scheduler, augment, **cfg.module
+        model,
+        instantiate(cfg.loss),
+        instantiate(cfg.optimizer),
+        scheduler,
+        augment,
+        config={
+            "model": OmegaConf.to_container(cfg.model, resolve=True),
+            "prior_uls": OmegaConf.to_container(cfg.prior_uls, resolve=True),
+        },
+        **cfg.module,
     )
     logger = instantiate(cfg.logger) if cfg.get("logger") and "_target_" in cfg.logger else False
     callbacks = [instantiate(c) for c in (cfg.get("callbacks") or {}).values() if "_target_" in c]
     if not cfg.trainer.get("enable_progress_bar", True):
         callbacks = [c for c in callbacks if not isinstance(c, ProgressBar)]
+    if not logger:  # logger=none: nothing to monitor the learning rate into
+        callbacks = [c for c in callbacks if not isinstance(c, LearningRateMonitor)]
     trainer = instantiate(
         cfg.trainer, logger=logger, callbacks=callbacks, default_root_dir=cfg.paths.run_dir
     )

@@ -33,6 +33,9 @@ class NRIOModule(L.LightningModule):
         init_vel_sigma: std (m/s) of the noise on the ground-truth start velocity of a training
             window (IR variants; validation windows start at rest, like an online run).
         tbptt: truncated back-propagation length (steps; None = the whole window).
+        config: what a checkpoint must carry to rebuild the model without the run's config
+            (``model``: the resolved model config, ``prior_uls``: the ULS prior's options);
+            saved under ``checkpoint["nrio"]`` and read by `nrio.localizer.load_model`.
     """
 
     def __init__(
@@ -48,6 +51,7 @@ class NRIOModule(L.LightningModule):
         init_uls_prob: float = 0.3,
         init_vel_sigma: float = 0.1,
         tbptt: int | None = None,
+        config: dict | None = None,
     ):
         super().__init__()
         self.model = model
@@ -61,6 +65,7 @@ class NRIOModule(L.LightningModule):
         self.init_uls_prob = init_uls_prob
         self.init_vel_sigma = init_vel_sigma
         self.tbptt = tbptt
+        self.config = dict(config or {})
         self._val_sq: list[Tensor] = []
         self._val_sq_xyz: list[Tensor] = []
         self._val_plot: dict[str, np.ndarray] | None = None
@@ -173,6 +178,11 @@ class NRIOModule(L.LightningModule):
         ax.set_title(f"first validation window, epoch {self.current_epoch}")
         exp.add_figure("val/trajectory", fig, global_step=self.global_step)
         plt.close(fig)
+
+    def on_save_checkpoint(self, checkpoint: dict) -> None:
+        from nrio.localizer import CHECKPOINT_KEY
+
+        checkpoint[CHECKPOINT_KEY] = {"version": 1, **self.config}
 
     def configure_optimizers(self):
         opt = self.optimizer_factory(params=self.parameters())

@@ -83,7 +83,8 @@ def imu_per_step(
 
     Returns ``imu`` [T, S, 6] (body frame, as measured), ``imu_dt`` [T, S] (each sample's
     integration weight: the time since the previous sample, capped at ``max_gap`` seconds so
-    that a gap in the IMU stream is not integrated as one long sample) and ``imu_mask`` [T, S];
+    that a gap in the IMU stream is not integrated as one long sample; 0 for the stream's
+    first sample) and ``imu_mask`` [T, S];
     S is the largest number of samples of any step (at least 1). Steps may hold different
     numbers of samples (IMU rate changes, dropped samples); the padding is masked. The first
     step keeps only the samples within one step duration before it.
@@ -95,7 +96,7 @@ def imu_per_step(
     keep &= (step > 0) | (imu_t > t[0] - dt_step[0])
     idx = np.nonzero(keep)[0]
     step = step[idx]
-    w = np.diff(imu_t, prepend=imu_t[0] - (np.median(np.diff(imu_t)) if len(imu_t) > 1 else 0))
+    w = np.diff(imu_t, prepend=imu_t[:1])  # the stream's first sample: no interval known
     w = np.minimum(w[idx], max_gap)
     counts = np.bincount(step, minlength=T)
     S = max(int(counts.max()) if len(counts) else 0, 1)

@@ -1,0 +1,59 @@
+"""``nrio-predict ckpt=PATH data.root=DIR data.test=[...]``: a trained model on new sequences.
+
+Runs the checkpoint's model online over every sequence (the test protocol: start from ULS, each
+estimate is the next prior) and writes TUM trajectories into the run directory, plus
+``metrics.json`` for the sequences that have ground truth. The model is rebuilt from the
+config saved inside the checkpoint; no training config is needed.
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+import torch
+from omegaconf import DictConfig, OmegaConf
+
+from nrio.cli._hydra import hydra_entry
+from nrio.data.errors import DataFormatError
+from nrio.data.splits import load_splits
+from nrio.evaluation.report import print_table
+from nrio.evaluation.runner import evaluate_method, write_json
+from nrio.localizer import load_model
+from nrio.training.online import ModelMethod
+
+log = logging.getLogger("nrio.predict")
+
+
+def run(cfg: DictConfig, out_dir: Path) -> dict[str, float]:
+    """The body of ``nrio-predict`` (tests call it without Hydra's main)."""
+    if cfg.threads:
+        torch.set_num_threads(int(cfg.threads))
+    model, info = load_model(cfg.ckpt)
+    splits = [s for s in cfg.splits if cfg.data.get(s)]
+    if not splits:
+        raise ValueError(f"nothing to predict: data.{'/'.join(cfg.splits)} is empty")
+    data = load_splits(cfg.data, tuple(splits))
+    method = ModelMethod(model, info.get("prior_uls") or {})
+    metrics, trajectories = evaluate_method(method, data, out_dir=out_dir, warmup=False)
+    write_json(out_dir / "metrics.json", metrics)
+    (out_dir / "config.yaml").write_text(OmegaConf.to_yaml(cfg, resolve=True))
+    n = sum(len(v) for v in trajectories.values())
+    with_gt = sum(s.has_gt for seqs in data.values() for s in seqs)
+    if with_gt:
+        print_table(metrics, [model.name], splits)
+    log.info(
+        "%s: %d sequence(s) estimated (%d with ground truth); trajectories in %s",
+        model.name,
+        n,
+        with_gt,
+        out_dir / "trajectories",
+    )
+    return metrics
+
+
+main = hydra_entry("predict", run, (DataFormatError, FileNotFoundError, ValueError))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,98 @@
+"""Trained models outside training: the streaming Localizer and nrio-predict, from checkpoints
+of a tiny IR-ULSG run (synthetic 6-DoF sequences with an IMU)."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hydra import compose, initialize_config_dir
+
+from nrio.cli import predict, train
+from nrio.config import config_dir
+from nrio.data.folder import read_sequence, write_sequence
+from nrio.data.synthetic import make_sequence
+from nrio.localizer import Localizer, load_model
+from nrio.training.online import run_online
+from nrio.training.prepare import prepare_sequence, step_durations
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory) -> tuple[Path, Path]:
+    root = tmp_path_factory.mktemp("imu_data")
+    for i, name in enumerate(("a", "b", "c")):
+        seq = make_sequence(T=80, planar=False, noise=0.02, seed=i, name=name, with_imu=True)
+        seq.imu[:, 2] += 9.81  # roughly level: gravity's reaction on the accelerometer
+        write_sequence(seq, root / name)
+    nogt = dataclasses.replace(read_sequence(root / "c"), name="c_nogt", gt_t=None, gt=None)
+    write_sequence(nogt, root / "c_nogt")
+    run_dir = tmp_path_factory.mktemp("run")
+    overrides = [
+        "data=folder",
+        f"data.root={root}",
+        "data.train=[a]",
+        "data.val=[b]",
+        "data.test=[c]",
+        "model=ir_ulsg",
+        "model.inertial.hidden=8",
+        "model.inertial.channels=8",
+        "debug=smoke",
+        "baselines={}",
+    ]
+    with initialize_config_dir(config_dir=config_dir(), version_base="1.3"):
+        cfg = compose("train", overrides=overrides)
+    metrics = train.run(cfg, run_dir)
+    assert "ir_ulsg/test/ape_xyz_rmse" in metrics
+    return root, run_dir / "checkpoints" / "last.ckpt"
+
+
+def test_localizer_streams_the_same_poses_as_the_offline_pass(trained):
+    root, ckpt = trained
+    seq = read_sequence(root / "c")
+    model, info = load_model(ckpt)
+    assert model.name == "ir_ulsg" and model.uses_imu
+    offline, _ = run_online(model, prepare_sequence(seq, info["prior_uls"]))
+    dt = step_durations(seq.t)
+    loc = Localizer.from_checkpoint(ckpt, seq.anchors_w, seq.tags_b, first_step_dt=dt[0])
+    poses = []
+    for k, t in enumerate(seq.t):
+        lo = seq.t[k - 1] if k else t - dt[0]
+        sel = (seq.imu_t > lo) & (seq.imu_t <= t)
+        ranges = np.where(seq.mask[k], seq.ranges[k], np.nan)
+        poses.append(loc.step(t, ranges, imu_t=seq.imu_t[sel], imu=seq.imu[sel]))
+    assert loc.valid
+    np.testing.assert_allclose(np.array(poses), offline, atol=2e-4)
+
+
+def test_localizer_rejects_wrong_shapes(trained):
+    root, ckpt = trained
+    seq = read_sequence(root / "c")
+    loc = Localizer.from_checkpoint(ckpt, seq.anchors_w, seq.tags_b)
+    with pytest.raises(ValueError, match="tags, anchors"):
+        loc.step(0.0, np.ones((2, 2)))
+
+
+def test_predict_on_new_sequences_with_and_without_ground_truth(trained, tmp_path):
+    root, ckpt = trained
+    with initialize_config_dir(config_dir=config_dir(), version_base="1.3"):
+        cfg = compose(
+            "predict", overrides=[f"ckpt={ckpt}", f"data.root={root}", "data.test=[c,c_nogt]"]
+        )
+    metrics = predict.run(cfg, tmp_path)
+    assert "ir_ulsg/test/c/ape_xyz_rmse" in metrics
+    assert not any(k.startswith("ir_ulsg/test/c_nogt/") for k in metrics)
+    assert json.loads((tmp_path / "metrics.json").read_text()) == metrics
+    tum = tmp_path / "trajectories" / "ir_ulsg" / "test" / "c_nogt.tum"
+    assert len(tum.read_text().splitlines()) == 80
+
+
+def test_unreadable_checkpoint_is_a_clear_error(tmp_path):
+    bad = tmp_path / "broken.ckpt"
+    bad.write_bytes(b"not a checkpoint")
+    with pytest.raises(ValueError, match="broken.ckpt"):
+        load_model(bad)
+    with pytest.raises(FileNotFoundError, match="missing.ckpt"):
+        load_model(tmp_path / "missing.ckpt")
