@@ -213,3 +213,29 @@ def test_nrio_eval_method_eskf_writes_metrics(tmp_path):
     metrics = run(cfg, tmp_path / "run")
     assert json.loads((tmp_path / "run" / "metrics.json").read_text()) == metrics
     assert np.isfinite(metrics["eskf/test/ape_xyz_rmse"]) and "eskf/val/val/ape_xy_rmse" in metrics
+
+
+def test_propagation_follows_a_noiseless_imu():
+    """The simulator's ideal IMU integrated from the true start state stays on the trajectory."""
+    from scipy.spatial.transform import Rotation
+
+    from nrio.baselines.eskf import prepare
+    from nrio.sim.imu import ideal_imu
+
+    cfg = load_scene_config("outdoor", {"splits": {"test": {"count": 1, "duration": 10.0}}})
+    sim = Simulator(cfg, seed=0).sequence("test", 0)
+    seq = dataclasses.replace(sim.sequence, imu=ideal_imu(sim.motion, sim.sequence.imu_t))
+    prep = prepare(seq)
+    kf = ErrorStateKF(ImuNoise())
+    start = sim.motion.poses(seq.t[:1])[0]
+    v0 = sim.motion.velocity(seq.t[:1])[0]
+    kf.reset(
+        start[:3], v0, Rotation.from_quat(start[3:]).as_matrix(), [0, 0, 0], [0, 0, 0], np.eye(15)
+    )
+    for k in range(1, len(seq.t)):
+        s = slice(prep.seg_idx[k - 1], prep.seg_idx[k])
+        kf.propagate(prep.seg_f[s], prep.seg_w[s], prep.seg_dt[s], prep.seg_rem[s])
+    end = sim.motion.poses(seq.t[-1:])[0]
+    assert np.abs(kf.p - end[:3]).max() < 2e-3
+    err = Rotation.from_quat(end[3:]).inv() * Rotation.from_matrix(kf.R)
+    assert np.degrees(err.magnitude()) < 1e-2
