@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import tempfile
 from pathlib import Path
 
@@ -16,7 +17,10 @@ from nrio.data.sequence import Sequence
 from nrio.graphs.builder import ANCHOR_TO_TAG, TAG_TO_BODY, anchors_per_item, build_graphs
 
 SETTINGS = settings(
-    max_examples=40, deadline=None, database=None, suppress_health_check=[HealthCheck.too_slow]
+    max_examples=int(os.environ.get("NRIO_HYPOTHESIS_EXAMPLES", 40)),
+    deadline=None,
+    database=None,
+    suppress_health_check=[HealthCheck.too_slow],
 )
 ID = st.text(alphabet="abcXYZ019_-", min_size=1, max_size=4)
 
@@ -108,8 +112,9 @@ def test_corrupted_files_give_a_located_error_or_clean_data(seq, edits, stem, mo
         try:
             back, report = read_sequence_report(sdir, cache=False, on_invalid=mode)
         except DataFormatError as e:
-            assert Path(e.path).parent == sdir
-            assert e.line is None or 1 <= e.line <= len(lines)
+            assert Path(e.path).parent == sdir  # the error may name another file (an id
+            if e.line is not None:  # edited in tags.csv is then unknown in ranges.csv)
+                assert 1 <= e.line <= len(Path(e.path).read_text().splitlines())
             return
     assert np.isfinite(back.ranges).all() and (back.ranges[back.mask] > 0).all()
     assert (back.ranges[back.mask] <= 1000).all() and (np.diff(back.t) > 0).all()
