@@ -14,6 +14,7 @@ defaults:
   - method@baselines.uls_calib: uls_calib
   - method@baselines.uls_knn: uls_knn
   - experiment: indoor                   # after the baselines: it may switch one off (null)
+  - sweep: null                          # sweep=optuna_lr_width: an Optuna search (docs/sweeps.md)
   - debug: null                          # debug=smoke: a tiny run (applied last)
 
 seed: 0

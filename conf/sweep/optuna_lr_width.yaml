@@ -1,8 +1,8 @@
 # @package _global_
 # Optuna (TPE) search over the learning rate and the graph network's width, minimising the
 # model's validation APE (never the test split):
-#   nrio-train -m +sweep=optuna_lr_width experiment=tunnel model=ulsg
-#   nrio-train -m +sweep=optuna_lr_width hydra.sweeper.n_trials=40 hydra.sweeper.n_jobs=2 \
+#   nrio-train -m sweep=optuna_lr_width experiment=tunnel model=ulsg
+#   nrio-train -m sweep=optuna_lr_width hydra.sweeper.n_trials=40 hydra.sweeper.n_jobs=2 \
 #       hydra/launcher=joblib hydra.launcher.n_jobs=2
 # Needs the `sweep` extra (pip install -e '.[sweep]'); see docs/sweeps.md. Trials are run
 # directories of the sweep like any other: nrio-compare reads them (one row per lr/width).

@@ -28,9 +28,12 @@ def hydra_entry(
     """
 
     @hydra.main(version_base="1.3", config_path=config_dir(), config_name=config_name)
-    def _main(cfg: DictConfig) -> None:
+    def _main(cfg: DictConfig):
         try:
-            run(cfg, Path(HydraConfig.get().runtime.output_dir))
+            result = run(cfg, Path(HydraConfig.get().runtime.output_dir))
+            # a sweeper (Optuna) minimises the run's ``optimized_metric``, a float
+            key = cfg.get("optimized_metric")
+            return result.get(key, float("nan")) if key and isinstance(result, dict) else result
         except user_errors as e:
             log.error("%s: %s", type(e).__name__, e)
             sys.exit(2)

@@ -37,7 +37,9 @@ def run(cfg: DictConfig, out_dir: Path) -> dict[str, float]:
         if not data["train"]:
             raise ValueError(f"method {method.name!r} needs training data: data.train is empty")
         method.fit(data["train"])
-    metrics, _ = evaluate_method(method, {s: data[s] for s in splits}, out_dir=out_dir)
+    metrics, _ = evaluate_method(
+        method, {s: data[s] for s in splits}, out_dir=out_dir, data_root=cfg.data.get("root")
+    )
     write_json(out_dir / "metrics.json", metrics)
     (out_dir / "config.yaml").write_text(OmegaConf.to_yaml(cfg, resolve=True))
     print_table(metrics, [method.name], splits)

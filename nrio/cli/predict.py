@@ -35,7 +35,9 @@ def run(cfg: DictConfig, out_dir: Path) -> dict[str, float]:
         raise ValueError(f"nothing to predict: data.{'/'.join(cfg.splits)} is empty")
     data = load_splits(cfg.data, tuple(splits))
     method = ModelMethod(model, info.get("prior_uls") or {})
-    metrics, trajectories = evaluate_method(method, data, out_dir=out_dir, warmup=False)
+    metrics, trajectories = evaluate_method(
+        method, data, out_dir=out_dir, warmup=False, data_root=cfg.data.get("root")
+    )
     write_json(out_dir / "metrics.json", metrics)
     (out_dir / "config.yaml").write_text(OmegaConf.to_yaml(cfg, resolve=True))
     n = sum(len(v) for v in trajectories.values())

@@ -139,6 +139,7 @@ def run(cfg: DictConfig, run_dir: Path) -> dict[str, float]:
         splits,
         out_dir=run_dir,
         warmup=False,
+        data_root=cfg.data.get("root"),
     )
     metrics[f"{name}/train/wall_s"] = time.perf_counter() - t_start
     write_json(run_dir / "metrics.json", metrics)  # the model's figures are safe from here on
@@ -150,7 +151,7 @@ def run(cfg: DictConfig, run_dir: Path) -> dict[str, float]:
             method = instantiate(bcfg)
             if method.needs_training:
                 method.fit(dm.sequences["train"])
-            m, _ = evaluate_method(method, splits, out_dir=run_dir)
+            m, _ = evaluate_method(method, splits, out_dir=run_dir, data_root=cfg.data.get("root"))
         except Exception:  # a broken baseline must not cost the trained model's results
             log.exception("baseline %s failed; its rows are missing from the table", key)
             failed.append(key)

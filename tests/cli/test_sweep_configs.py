@@ -22,7 +22,7 @@ def test_optuna_sweep_config_composes():
     pytest.importorskip("hydra_plugins.hydra_optuna_sweeper")
     with initialize_config_dir(config_dir=config_dir(), version_base="1.3"):
         cfg = compose(
-            "train", overrides=["+sweep=optuna_lr_width", "model=ug"], return_hydra_config=True
+            "train", overrides=["sweep=optuna_lr_width", "model=ug"], return_hydra_config=True
         )
     assert cfg.hydra.sweeper._target_.endswith("OptunaSweeper")
     assert cfg.optimized_metric == "ug/val/ape_xy_rmse"
