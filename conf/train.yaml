@@ -38,6 +38,7 @@ module:                  # nrio.training.module.NRIOModule
 augment:
   anchor_dropout: {p: 0.1, p_measurement: 0.02}
   range_noise: {sigma: 0.01}
+  imu_bias: {accel_sigma: 0.05, gyro_sigma: 0.002}   # per-window IMU bias (IR variants only)
 evaluate:
   splits: [val, test]    # online passes after training (baselines: cfg.baselines)
 paths:

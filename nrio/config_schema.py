@@ -10,7 +10,7 @@ naming the key::
     ConfigError: windows.window: expected an integer, got 'abc' (str)
 
 The schemas are dataclasses built from the signatures of the constructors the sections feed
-(``WindowDataModule``, ``NRIOModule``, ``AnchorDropout``, ``RangeNoise``), so they follow those
+(``WindowDataModule``, ``NRIOModule``, the augmentations of ``AUGMENTATIONS``), so they follow those
 signatures: annotations give the expected type (``X | None``: may be null) and `CHECKS` the
 range of known keys.
 """
@@ -68,6 +68,7 @@ CHECKS: dict[str, dict[str, tuple]] = {
     },
     "augment.anchor_dropout": {"p": _PROB, "p_measurement": _PROB},
     "augment.range_noise": {"sigma": _NONNEG},
+    "augment.imu_bias": {"accel_sigma": _NONNEG, "gyro_sigma": _NONNEG},
 }
 
 
@@ -88,7 +89,7 @@ def schema_from_signature(fn, name: str, skip: tuple[str, ...] = (), checks=None
 def section_schemas() -> dict[str, tuple[type, bool]]:
     """name -> (schema, unknown keys are errors), built from the constructors the keys feed."""
     from datamodules import WindowDataModule
-    from nrio.training.augment import AnchorDropout, RangeNoise
+    from nrio.training.augment import AUGMENTATIONS
     from nrio.training.module import NRIOModule
 
     windows = schema_from_signature(
@@ -100,17 +101,18 @@ def section_schemas() -> dict[str, tuple[type, bool]]:
         ("model", "loss", "optimizer", "scheduler", "augment", "config"),
         CHECKS["module"],
     )
-    dropout = schema_from_signature(
-        AnchorDropout.__init__, "AnchorDropoutSchema", (), CHECKS["augment.anchor_dropout"]
-    )
-    noise = schema_from_signature(
-        RangeNoise.__init__, "RangeNoiseSchema", (), CHECKS["augment.range_noise"]
-    )
     augment = dataclasses.make_dataclass(
         "AugmentSchema",
         [
-            ("anchor_dropout", dropout | None, field(default=None)),
-            ("range_noise", noise | None, field(default=None)),
+            (
+                key,
+                schema_from_signature(
+                    cls.__init__, f"{cls.__name__}Schema", (), CHECKS.get(f"augment.{key}")
+                )
+                | None,
+                field(default=None),
+            )
+            for key, cls in AUGMENTATIONS.items()
         ],
     )
     return {

@@ -20,10 +20,17 @@ from lightning.pytorch.callbacks import LearningRateMonitor, ProgressBar
 from omegaconf import DictConfig, OmegaConf, open_dict
 
 from nrio.cli._hydra import hydra_entry
+from nrio.config_schema import ConfigError, validate_config
 from nrio.data.errors import DataFormatError
 from nrio.evaluation.report import print_table
 from nrio.evaluation.runner import evaluate_method, write_json
-from nrio.training.augment import AnchorDropout, RangeNoise
+from nrio.training.augment import AUGMENTATIONS
+from nrio.training.checkpoint_io import (
+    AtomicCheckpointIO,
+    CorruptCheckpointError,
+    load_checkpoint,
+    newest_valid_checkpoint,
+)
 from nrio.training.module import NRIOModule
 from nrio.training.online import ModelMethod
 
@@ -71,11 +78,7 @@ def build(cfg: DictConfig):
     scheduler = (
         instantiate(cfg.scheduler) if cfg.get("scheduler") and "_target_" in cfg.scheduler else None
     )
-    augment = []
-    if cfg.augment.get("anchor_dropout"):
-        augment.append(AnchorDropout(**cfg.augment.anchor_dropout))
-    if cfg.augment.get("range_noise"):
-        augment.append(RangeNoise(**cfg.augment.range_noise))
+    augment = [cls(**cfg.augment[k]) for k, cls in AUGMENTATIONS.items() if cfg.augment.get(k)]
     module = NRIOModule(
         model,
         instantiate(cfg.loss),
@@ -95,7 +98,11 @@ def build(cfg: DictConfig):
     if not logger:  # logger=none: nothing to monitor the learning rate into
         callbacks = [c for c in callbacks if not isinstance(c, LearningRateMonitor)]
     trainer = instantiate(
-        cfg.trainer, logger=logger, callbacks=callbacks, default_root_dir=cfg.paths.run_dir
+        cfg.trainer,
+        logger=logger,
+        callbacks=callbacks,
+        default_root_dir=cfg.paths.run_dir,
+        plugins=[AtomicCheckpointIO()],  # temp file + os.replace, the previous one kept
     )
     return dm, module, trainer
 
@@ -103,6 +110,7 @@ def build(cfg: DictConfig):
 def run(cfg: DictConfig, run_dir: Path) -> dict[str, float]:
     """The body of ``nrio-train`` (tests call it without Hydra's main)."""
     t_start = time.perf_counter()
+    validate_config(cfg)  # wrong types or values fail here, with the key named
     run_dir = Path(run_dir)
     _check_writable(run_dir)
     with open_dict(cfg):
@@ -118,9 +126,10 @@ def run(cfg: DictConfig, run_dir: Path) -> dict[str, float]:
     dm, module, trainer = build(cfg)
     dm.setup()
     ckpt_path = cfg.ckpt_path
-    if ckpt_path == "last":
-        last = run_dir / "checkpoints" / "last.ckpt"
-        ckpt_path = str(last) if last.is_file() else None
+    if ckpt_path == "last":  # the newest checkpoint that loads (a corrupt one is skipped)
+        found = newest_valid_checkpoint(run_dir / "checkpoints")
+        ckpt_path = str(found) if found else None
+        log.info("resuming from %s", ckpt_path or "scratch (no valid checkpoint)")
     trainer.fit(module, datamodule=dm, ckpt_path=ckpt_path)
 
     best = (
@@ -129,7 +138,7 @@ def run(cfg: DictConfig, run_dir: Path) -> dict[str, float]:
         else ""
     )
     if best and os.path.isfile(best):
-        state = torch.load(best, map_location="cpu", weights_only=False)["state_dict"]
+        state = load_checkpoint(best)["state_dict"]
         module.load_state_dict(state)
         log.info("evaluating the best checkpoint %s", best)
     splits = {s: dm.sequences[s] for s in cfg.evaluate.splits if dm.sequences.get(s)}
@@ -187,7 +196,7 @@ def run(cfg: DictConfig, run_dir: Path) -> dict[str, float]:
     return metrics
 
 
-main = hydra_entry("train", run, (DataFormatError,))
+main = hydra_entry("train", run, (DataFormatError, ConfigError, CorruptCheckpointError))
 
 
 if __name__ == "__main__":

@@ -4,9 +4,10 @@ A run directory is one that holds ``metrics.json``, ``config.yaml`` or ``.hydra/
 (``nrio-train`` and ``nrio-eval`` write them; a multirun directory holds one per job). Runs are
 grouped by scene (the ``experiment`` override, else the ``data`` override, else Hydra's
 ``experiment`` choice) and variant (the model's name plus the run's command-line overrides other
-than ``seed``, ``model``, ``experiment``, ``hydra...`` and those that all runs share); each group's figures are the mean and sample standard deviation over its runs
-(seeds). The baselines evaluated in every run (``uls``, ``uls_calib``, ...) are rows too: runs
-that give them identical figures (same data, deterministic method) count once.
+than ``seed``, ``model``, ``experiment``, ``hydra...`` and those that all runs share); each
+group's figures are the mean and sample standard deviation over its runs (seeds). The baselines
+evaluated in every run (``uls``, ``uls_calib``, ...) are rows too: runs that give them identical
+figures (same data, deterministic method) count once.
 
 A run without ``metrics.json`` is ``failed``, one whose ``metrics.json`` lacks the model's figures
 of the split is ``missing``: both are listed as rows of their own, never dropped.

@@ -39,3 +39,29 @@ class RangeNoise:
         noise = torch.randn(batch["ranges"].shape, generator=g, dtype=batch["ranges"].dtype)
         batch["ranges"] = (batch["ranges"] + self.sigma * noise).clamp_min(0.01) * batch["mask"]
         return batch
+
+
+class ImuBias:
+    """Add a random constant bias per window to the IMU samples (accelerometer ``accel_sigma``
+    m/s^2, gyroscope ``gyro_sigma`` rad/s per axis): training windows are short, and without
+    this the network learns to trust an integration whose drift only shows over many seconds."""
+
+    def __init__(self, accel_sigma: float = 0.05, gyro_sigma: float = 0.002):
+        self.accel_sigma, self.gyro_sigma = accel_sigma, gyro_sigma
+
+    def __call__(
+        self, batch: dict[str, Tensor], g: torch.Generator | None = None
+    ) -> dict[str, Tensor]:
+        if "imu" not in batch:
+            return batch
+        imu = batch["imu"]  # [B,K,S,6]
+        B = imu.shape[0]
+        scale = imu.new_tensor([self.accel_sigma] * 3 + [self.gyro_sigma] * 3)
+        bias = torch.randn(B, 1, 1, 6, generator=g, dtype=imu.dtype) * scale
+        batch = dict(batch)
+        batch["imu"] = imu + bias * batch["imu_mask"][..., None].to(imu.dtype)
+        return batch
+
+
+# config key under ``augment`` -> augmentation (applied in this order)
+AUGMENTATIONS = {"anchor_dropout": AnchorDropout, "range_noise": RangeNoise, "imu_bias": ImuBias}

@@ -13,6 +13,7 @@ from torch import Tensor
 
 from nrio.geometry.rotations import level_with_gravity
 from nrio.models.fusion import RangingOdometry
+from nrio.training.guards import NonFiniteGuard
 from nrio.training.losses import CombinedLoss
 
 
@@ -66,6 +67,7 @@ class NRIOModule(L.LightningModule):
         self.init_vel_sigma = init_vel_sigma
         self.tbptt = tbptt
         self.config = dict(config or {})
+        self.nonfinite_guard = NonFiniteGuard(max_consecutive=3)
         self._val_sq: list[Tensor] = []
         self._val_sq_xyz: list[Tensor] = []
         self._val_plot: dict[str, np.ndarray] | None = None
@@ -123,13 +125,13 @@ class NRIOModule(L.LightningModule):
         for aug in self.augment:
             batch = aug(batch)
         _, losses = self._forward_loss(batch, train=True)
+        if not self.nonfinite_guard.check(losses["loss"], self.global_step):
+            return None  # skipped (no backward, no optimiser step); aborts after a few in a row
         B = batch["ranges"].shape[0]
         for k, v in losses.items():
             self.log(
                 f"train/{k}", v, prog_bar=k == "loss", batch_size=B, on_step=True, on_epoch=True
             )
-        if not torch.isfinite(losses["loss"]):
-            raise FloatingPointError(f"non-finite training loss at step {self.global_step}")
         return losses["loss"]
 
     def validation_step(self, batch: dict[str, Tensor], batch_idx: int) -> None:
