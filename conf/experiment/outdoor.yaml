@@ -6,14 +6,14 @@ defaults:
   - override /data: sim_outdoor
   - override /model: ir_ulsg
 windows:
-  window: 32         # 1.6 s of 20 Hz steps per training window
-  stride: 8
+  window: 64         # 3.2 s of 20 Hz steps: long enough for IMU drift to show
+  stride: 16
   batch_size: 32
   val_window: 400    # 20 s validation windows (batched)
 trainer:
-  max_epochs: 12
+  max_epochs: 10
 module:
-  init_pos_sigma: 0.3
+  init_pos_sigma: 0.5
   init_yaw_sigma_deg: 10.0
   init_tilt_sigma_deg: 2.0
   init_uls_prob: 0.3

@@ -7,14 +7,14 @@ defaults:
   - override /data: sim_tunnel
   - override /model: ir_ulsg
 windows:
-  window: 32         # 3.2 s of 10 Hz steps per training window
-  stride: 8
+  window: 64         # 6.4 s of 10 Hz steps: long enough for IMU drift to show
+  stride: 16
   batch_size: 32
   val_window: 300    # 30 s validation windows (batched)
 trainer:
-  max_epochs: 12
+  max_epochs: 10
 module:
-  init_pos_sigma: 0.3        # m: start windows off the truth, as a ULS start is
+  init_pos_sigma: 0.5        # m: start windows off the truth, as a ULS start is
   init_yaw_sigma_deg: 10.0
   init_tilt_sigma_deg: 2.0   # roll/pitch errors (an accelerometer levelling in motion)
   init_uls_prob: 0.3

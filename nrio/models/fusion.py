@@ -13,8 +13,9 @@ next step's prior. Steps without any range return the prior unchanged.
 
 The recurrent state is a dict: ``p`` [B,3] and ``R`` [B,3,3] (the pose in W), plus for the IR
 variants ``v`` [B,3] (velocity in W) and ``h`` (the GRU state). The velocity is carried like an
-alpha-beta filter's: predicted with the IMU's acceleration, then corrected by a learned gain
-times the graph's correction of the prior per second (docs/architecture.md).
+alpha-beta-gamma filter's: predicted with the IMU's acceleration minus an accelerometer-bias
+estimate ``b``, then both corrected by learned gains times the graph's correction of the prior
+(docs/architecture.md).
 """
 
 from __future__ import annotations
@@ -37,6 +38,11 @@ State = dict[str, Tensor]
 ANCHOR_DIM, TAG_DIM, POSE_DIM = 4, 3, 9  # anchor (xyz in N, range), tag (xyz in B), pose (xyz, 6-D)
 
 
+def _logit(p: float) -> Tensor:
+    p = min(max(float(p), 1e-4), 1 - 1e-4)
+    return torch.tensor(math.log(p / (1 - p)))
+
+
 class RangingOdometry(nn.Module):
     """Args:
     graph_net: a callable (anchor_dim, tag_dim, body_dim) -> nn.Module (a Hydra partial of
@@ -57,6 +63,9 @@ class RangingOdometry(nn.Module):
         prior, ULS minus prior): centimetre signals would otherwise reach the network as ~0.01
         next to inputs of ~1, and training can stall for epochs before it uses them.
     velocity_gain: initial gain of the velocity correction (IR variants; learned, per axis).
+    bias_gain: initial gain of the acceleration-bias correction (IR variants; learned, per
+        axis): with it the velocity state is an alpha-beta-gamma filter's, which a constant
+        accelerometer bias cannot drag away.
     """
 
     def __init__(
@@ -70,6 +79,7 @@ class RangingOdometry(nn.Module):
         length_scale: float = 1.0,
         residual_scale: float = 0.1,
         velocity_gain: float = 0.2,
+        bias_gain: float = 0.02,
     ):
         super().__init__()
         self.name = name
@@ -87,8 +97,8 @@ class RangingOdometry(nn.Module):
             anchor_dim=ANCHOR_DIM + 4 * int(prior_residual), tag_dim=TAG_DIM, body_dim=body_dim
         )
         if inertial is not None:
-            g = min(max(velocity_gain, 1e-3), 1 - 1e-3)
-            self.velocity_gain_logit = nn.Parameter(torch.full((3,), math.log(g / (1 - g))))
+            self.velocity_gain_logit = nn.Parameter(_logit(velocity_gain).expand(3).clone())
+            self.bias_gain_logit = nn.Parameter(_logit(bias_gain).expand(3).clone())
 
     @property
     def uses_imu(self) -> bool:
@@ -113,6 +123,7 @@ class RangingOdometry(nn.Module):
         state = {"p": p_w, "R": R_w}
         if self.uses_imu:
             state["v"] = torch.zeros_like(p_w) if v_w is None else v_w
+            state["b"] = torch.zeros_like(p_w)  # accelerometer bias estimate, in W
             state["h"] = self.inertial.initial_state(p_w.shape[0], p_w)
         return state
 
@@ -142,7 +153,14 @@ class RangingOdometry(nn.Module):
         feats: list[Tensor] = []
         if self.uses_imu:
             ir = self.inertial(
-                x["imu"], x["imu_dt"], x["imu_mask"], R_w, state["v"], x["step_dt"], state["h"]
+                x["imu"],
+                x["imu_dt"],
+                x["imu_mask"],
+                R_w,
+                state["v"],
+                x["step_dt"],
+                state["h"],
+                state["b"],
             )
             p_w = p_w + ir["delta_p"]  # the prior: previous estimate (+) the IMU delta
             R_w = ir["delta_R"] @ R_w
@@ -200,8 +218,10 @@ class RangingOdometry(nn.Module):
         if self.uses_imu:
             dt = x["step_dt"].clamp_min(1e-3)[:, None]
             gain = torch.sigmoid(self.velocity_gain_logit)
-            v_pred = state["v"] + ir["accel"] * dt
-            new_state["v"] = v_pred + gain * (p_new_w - p_w) / dt
+            innovation = (p_new_w - p_w) / dt  # the graph's correction of the prior, per second
+            v_pred = state["v"] + ir["accel"] * dt  # accel: bias-corrected by the IR
+            new_state["v"] = v_pred + gain * innovation
+            new_state["b"] = state["b"] - torch.sigmoid(self.bias_gain_logit) * innovation / dt
             new_state["h"] = ir["h"]
         outputs.update(
             p_w=p_new_w,

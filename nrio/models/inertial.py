@@ -87,6 +87,7 @@ class InertialNet(nn.Module):
         v_w: Tensor,
         step_dt: Tensor,
         h: Tensor,
+        bias_w: Tensor | None = None,
     ) -> dict[str, Tensor]:
         """One step for B items.
 
@@ -97,6 +98,7 @@ class InertialNet(nn.Module):
             v_w: [B, 3] the current velocity estimate in W.
             step_dt: [B] seconds since the previous step.
             h: [L, B, H] GRU state.
+            bias_w: [B, 3] optional accelerometer-bias estimate in W, removed from the samples.
 
         Returns:
             ``delta_p`` [B,3] (m, W), ``delta_R`` [B,3,3] (left increment in W), ``accel`` [B,3]
@@ -106,6 +108,8 @@ class InertialNet(nn.Module):
         w = imu_dt * m  # [B,S]
         acc_w = (R_w[:, None] @ imu_b[..., :3, None])[..., 0]  # [B,S,3]
         acc_w = acc_w - acc_w.new_tensor([0.0, 0.0, self.gravity])
+        if bias_w is not None:
+            acc_w = acc_w - bias_w[:, None]
         gyr_w = (R_w[:, None] @ imu_b[..., 3:, None])[..., 0]
         acc_w, gyr_w = acc_w * m[..., None], gyr_w * m[..., None]
         dt = step_dt.clamp_min(1e-3)
