@@ -3,6 +3,7 @@
 # rectangle, flights from ~30 m outside the anchors' hull into it. Any variant:
 #   nrio-train experiment=outdoor model=ug|ulsg|ir_ug|ir_ulsg
 defaults:
+  - /method@baselines.eskf: eskf   # the classical UWB+IMU peer (docs/eskf.md)
   - override /data: sim_outdoor
   - override /model: ir_ulsg
 windows:
@@ -22,4 +23,6 @@ model:
   prior_residual: true
   ls_rotation: true
 baselines:
+  eskf:
+    range_noise: learned     # range noise and bias fitted on data.train (not the simulator's)
   uls_knn: null

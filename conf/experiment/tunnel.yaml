@@ -4,6 +4,7 @@
 # have 10 s windows with half of the anchors off. Any variant:
 #   nrio-train experiment=tunnel model=ug|ulsg|ir_ug|ir_ulsg
 defaults:
+  - /method@baselines.eskf: eskf   # the classical UWB+IMU peer (docs/eskf.md)
   - override /data: sim_tunnel
   - override /model: ir_ulsg
 windows:
@@ -23,4 +24,6 @@ model:
   prior_residual: true
   ls_rotation: true
 baselines:
+  eskf:
+    range_noise: learned     # range noise and bias fitted on data.train (not the simulator's)
   uls_knn: null              # fingerprinting is meaningless along a 330 m tunnel
