@@ -140,3 +140,34 @@ def read_errors_csv(path: str | Path) -> pd.DataFrame:
         if c in df:
             df[c] = df[c].astype("Int64")
     return df
+
+
+def recovery_times(
+    t: np.ndarray,
+    err: np.ndarray,
+    missing: np.ndarray,
+    reference: float,
+    window_s: float = 1.0,
+    factor: float = 1.5,
+) -> list[float]:
+    """Seconds each missing-anchor window takes to recover after the anchors return.
+
+    Recovery is the first time, from the window's end on, at which the trailing ``window_s``
+    mean of ``err`` is back within ``factor`` × ``reference`` (the normal-condition RMSE of the
+    same sequence); 0 if it never left. A window that does not recover before the sequence
+    ends counts the remaining time. Windows ending with the sequence are not counted.
+    """
+    t, err, missing = np.asarray(t), np.asarray(err, float), np.asarray(missing, bool)
+    if len(t) == 0 or not missing.any():
+        return []
+    # trailing mean over window_s, by cumulative sums
+    csum = np.concatenate([[0.0], np.cumsum(err)])
+    start = np.searchsorted(t, t - window_s, side="left")
+    idx = np.arange(len(t))
+    trailing = (csum[idx + 1] - csum[start]) / (idx + 1 - start)
+    ends = np.flatnonzero(missing[:-1] & ~missing[1:]) + 1  # first frame after each window
+    out = []
+    for e in ends:
+        ok = np.flatnonzero(trailing[e:] <= factor * reference)
+        out.append(float(t[e + ok[0]] - t[e]) if len(ok) else float(t[-1] - t[e]))
+    return out

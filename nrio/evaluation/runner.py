@@ -24,6 +24,7 @@ from nrio.evaluation.conditions import (
     condition_masks,
     errors_frame,
     labels_for,
+    recovery_times,
     write_errors_csv,
 )
 from nrio.evaluation.metrics import concat_errors, frame_errors, summarize
@@ -68,6 +69,7 @@ def evaluate_method(
             method.estimate(seqs[0].time_slice(0, min(len(seqs[0]), 200)))
         parts, valids, frames, seconds = [], [], 0, 0.0
         cond_parts: dict[str, list] = {c: [] for c in CONDITIONS}
+        recovery: list[float] = []
         base = None if out_dir is None else Path(out_dir) / "trajectories" / name / split
         trajectories[split] = {}
         for seq in seqs:
@@ -95,9 +97,13 @@ def evaluate_method(
             aligned = found = None
             if labels is not None:
                 aligned, found = align_labels(labels, traj.t)
-                for c, sel in condition_masks(aligned, found).items():
+                masks = condition_masks(aligned, found)
+                for c, sel in masks.items():
                     if sel.any():
                         cond_parts[c].append(({k: e[sel] for k, e in err.items()}, traj.valid[sel]))
+                if masks["missing"].any() and masks["normal"].any():
+                    normal_rmse = float(np.sqrt(np.mean(err["xyz"][masks["normal"]] ** 2)))
+                    recovery += recovery_times(traj.t, err["xyz"], masks["missing"], normal_rmse)
             if base is not None:
                 write_errors_csv(
                     base / f"{safe_name(seq.name)}.errors.csv",
@@ -111,6 +117,10 @@ def evaluate_method(
                 pooled = concat_errors([e for e, _ in cp])
                 for k, v in summarize(pooled, np.concatenate([v for _, v in cp])).items():
                     metrics[f"{name}/{split}/cond/{c}/{k}"] = v
+        if recovery:  # after the missing-anchor windows (see conditions.recovery_times)
+            metrics[f"{name}/{split}/cond/missing/recovery_s_max"] = max(recovery)
+            metrics[f"{name}/{split}/cond/missing/recovery_s_mean"] = float(np.mean(recovery))
+            metrics[f"{name}/{split}/cond/missing/windows"] = float(len(recovery))
         metrics[f"{name}/{split}/frames_per_s"] = frames / max(seconds, 1e-12)
     return metrics, trajectories
 
