@@ -6,9 +6,11 @@ from __future__ import annotations
 from collections.abc import Mapping
 
 import lightning as L
+import numpy as np
 import torch
 from torch import Tensor
-from torch.utils.data import DataLoader, Dataset
+from torch.utils.data import DataLoader, Dataset, Sampler
+from torchdata.stateful_dataloader import StatefulDataLoader
 
 from nrio.data.splits import load_splits
 from nrio.training.prepare import IMU_KEYS, STATIC_KEYS, STEP_KEYS, prepare_sequence
@@ -39,6 +41,61 @@ class WindowDataset(Dataset):
         item["seq_index"] = torch.tensor(seq)
         item["start"] = torch.tensor(s)
         return item
+
+
+class EpochShuffleSampler(Sampler[int]):
+    """A shuffle whose order is a pure function of ``(seed, epoch)``, resumable mid-epoch.
+
+    Lightning's fit loop calls `set_epoch` before every epoch (also through its
+    `DistributedSamplerWrapper` under DDP); a `RandomSampler` instead draws each epoch from a
+    generator whose state no checkpoint carries, so a resumed run would see other epoch orders.
+
+    The sampler is also `Stateful` for torchdata's `StatefulDataLoader`: its state is the epoch
+    and the position within that epoch's permutation. The permutation is drawn lazily, at the
+    first index taken from an iterator: on a resume Lightning creates the iterator (and loads
+    the state) before it calls `set_epoch`. A saved position is only used if it belongs to the
+    epoch being started (a checkpoint written at the end of an epoch starts the next one at 0).
+    """
+
+    def __init__(self, n: int, seed: int = 0, epoch: int = 0):
+        self.n, self.seed, self.epoch = int(n), int(seed), int(epoch)
+        self._live = (self.epoch, 0)  # (epoch, indices yielded) of the newest iterator
+        self._resume: tuple[int, int] | None = None
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = int(epoch)
+
+    def permutation(self, epoch: int | None = None) -> list[int]:
+        epoch = self.epoch if epoch is None else int(epoch)
+        mixed = np.random.SeedSequence([self.seed, epoch]).generate_state(1, dtype=np.uint64)[0]
+        g = torch.Generator().manual_seed(int(mixed) & 0x7FFF_FFFF_FFFF_FFFF)
+        return torch.randperm(self.n, generator=g).tolist()
+
+    def __iter__(self):
+        epoch, start = self.epoch, 0
+        if self._resume is not None:
+            saved_epoch, saved_pos = self._resume
+            self._resume = None
+            if saved_epoch == epoch:
+                start = saved_pos
+        perm = self.permutation(epoch)
+        self._live = (epoch, start)
+        for i in range(start, self.n):
+            self._live = (epoch, i + 1)
+            yield perm[i]
+
+    def __len__(self) -> int:
+        return self.n
+
+    def state_dict(self) -> dict[str, int]:
+        return {"seed": self.seed, "epoch": self._live[0], "position": self._live[1]}
+
+    def load_state_dict(self, state: Mapping) -> None:
+        if int(state["seed"]) != self.seed:
+            raise ValueError(
+                f"the checkpoint's training shuffle has seed {state['seed']}, this run {self.seed}"
+            )
+        self._resume = (int(state["epoch"]), int(state["position"]))
 
 
 def collate_windows(items: list[dict[str, Tensor]]) -> dict[str, Tensor]:
@@ -88,7 +145,11 @@ class WindowDataModule(L.LightningDataModule):
             not overlap.
         uls: keyword arguments of the least-squares prior (`nrio.lsq.uls.solve_poses`).
         num_workers: DataLoader workers (0: in the main process, deterministic and cheap here).
-        seed: seed of the training shuffle.
+        seed: seed of the training shuffle (epoch ``e`` is shuffled by ``(seed, e)`` alone).
+
+    The training loader is a torchdata `StatefulDataLoader`: its position within an epoch goes
+    into Lightning's checkpoints, so a run resumed mid-epoch continues with the next batch
+    instead of replaying the epoch (docs/training.md). Under DDP ``batch_size`` is per process.
     """
 
     def __init__(
@@ -124,20 +185,27 @@ class WindowDataModule(L.LightningDataModule):
         if not self.prepared["train"]:
             raise ValueError("data.train is empty: nothing to train on")
 
-    def train_dataloader(self) -> DataLoader:
+    def train_dataloader(self) -> StatefulDataLoader:
         ds = WindowDataset(self.prepared["train"], self.window, self.stride)
         if len(ds) == 0:
             raise ValueError(f"no training window of {self.window} steps fits the train sequences")
+        # An explicit generator: the loader's base seed is drawn from it, not from the global
+        # torch RNG (whose draws would otherwise depend on when the iterator is created).
         g = torch.Generator().manual_seed(self.seed)
-        return DataLoader(
+        return StatefulDataLoader(
             ds,
             batch_size=self.batch_size,
-            shuffle=True,
+            sampler=EpochShuffleSampler(len(ds), self.seed, epoch=self._current_epoch()),
             generator=g,
             collate_fn=collate_windows,
             num_workers=self.num_workers,
             drop_last=len(ds) > self.batch_size,
         )
+
+    def _current_epoch(self) -> int:
+        """The trainer's epoch (restored from a checkpoint on a resume), 0 without a trainer."""
+        trainer = getattr(self, "trainer", None)
+        return int(trainer.current_epoch) if trainer is not None else 0
 
     def val_dataloader(self) -> DataLoader:
         ds = WindowDataset(self.prepared.get("val", []), self.val_window, self.val_window)

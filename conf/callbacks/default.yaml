@@ -1,4 +1,4 @@
-checkpoint:
+checkpoint:              # first: trainer.checkpoint_callback, whose best model nrio-train evaluates
   _target_: lightning.pytorch.callbacks.ModelCheckpoint
   dirpath: ${paths.run_dir}/checkpoints
   monitor: val/ape_xy_rmse
@@ -6,6 +6,16 @@ checkpoint:
   save_last: true
   save_top_k: 1
   filename: best
+step_checkpoint:         # checkpoints/step.ckpt every N optimiser steps: a killed run loses < N
+  _target_: lightning.pytorch.callbacks.ModelCheckpoint
+  dirpath: ${paths.run_dir}/checkpoints
+  every_n_train_steps: 200
+  save_top_k: 1          # no monitor: the newest only, overwritten in place
+  save_last: false
+  filename: step
+  enable_version_counter: false
+rng_state:               # torch/numpy/python RNG states in every checkpoint (docs/training.md)
+  _target_: nrio.training.resume.RNGStateCallback
 lr_monitor:
   _target_: lightning.pytorch.callbacks.LearningRateMonitor
   logging_interval: epoch
