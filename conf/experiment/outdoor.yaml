@@ -26,3 +26,6 @@ baselines:
   eskf:
     range_noise: learned     # range noise and bias fitted on data.train (not the simulator's)
   uls_knn: null
+callbacks:
+  checkpoint:
+    monitor: val/ape_xyz_rmse  # a 3-D scene: choose the checkpoint on the 3-D error

@@ -27,3 +27,6 @@ baselines:
   eskf:
     range_noise: learned     # range noise and bias fitted on data.train (not the simulator's)
   uls_knn: null              # fingerprinting is meaningless along a 330 m tunnel
+callbacks:
+  checkpoint:
+    monitor: val/ape_xyz_rmse  # a 3-D scene: choose the checkpoint on the 3-D error
