@@ -55,10 +55,18 @@ class EpochShuffleSampler(Sampler[int]):
     first index taken from an iterator: on a resume Lightning creates the iterator (and loads
     the state) before it calls `set_epoch`. A saved position is only used if it belongs to the
     epoch being started (a checkpoint written at the end of an epoch starts the next one at 0).
+
+    With ``world_size > 1`` (DDP without Lightning's sampler replacement) rank ``r`` takes
+    ``perm[r::world_size]`` of the epoch's permutation (its tail cut to a multiple of
+    ``world_size``): batch ``j`` of all ranks together holds the windows of batch ``j`` of a
+    single process whose batch is ``world_size`` times larger.
     """
 
-    def __init__(self, n: int, seed: int = 0, epoch: int = 0):
+    def __init__(self, n: int, seed: int = 0, epoch: int = 0, rank: int = 0, world_size: int = 1):
+        if not 0 <= rank < world_size:
+            raise ValueError(f"rank {rank} is not in [0, world_size={world_size})")
         self.n, self.seed, self.epoch = int(n), int(seed), int(epoch)
+        self.rank, self.world_size = int(rank), int(world_size)
         self._live = (self.epoch, 0)  # (epoch, indices yielded) of the newest iterator
         self._resume: tuple[int, int] | None = None
 
@@ -78,23 +86,31 @@ class EpochShuffleSampler(Sampler[int]):
             self._resume = None
             if saved_epoch == epoch:
                 start = saved_pos
-        perm = self.permutation(epoch)
+        perm = self.permutation(epoch)[: len(self) * self.world_size][self.rank :: self.world_size]
         self._live = (epoch, start)
-        for i in range(start, self.n):
+        for i in range(start, len(perm)):
             self._live = (epoch, i + 1)
             yield perm[i]
 
     def __len__(self) -> int:
-        return self.n
+        return self.n // self.world_size
 
     def state_dict(self) -> dict[str, int]:
-        return {"seed": self.seed, "epoch": self._live[0], "position": self._live[1]}
+        return {
+            "seed": self.seed,
+            "world_size": self.world_size,
+            "epoch": self._live[0],
+            "position": self._live[1],
+        }
 
     def load_state_dict(self, state: Mapping) -> None:
         if int(state["seed"]) != self.seed:
             raise ValueError(
                 f"the checkpoint's training shuffle has seed {state['seed']}, this run {self.seed}"
             )
+        if int(state.get("world_size", 1)) != self.world_size:  # other shards: restart the epoch
+            self._resume = None
+            return
         self._resume = (int(state["epoch"]), int(state["position"]))
 
 
@@ -192,15 +208,31 @@ class WindowDataModule(L.LightningDataModule):
         # An explicit generator: the loader's base seed is drawn from it, not from the global
         # torch RNG (whose draws would otherwise depend on when the iterator is created).
         g = torch.Generator().manual_seed(self.seed)
+        rank, world = self._shard()
+        sampler = EpochShuffleSampler(len(ds), self.seed, self._current_epoch(), rank, world)
+        if len(sampler) == 0:
+            raise ValueError(f"{len(ds)} training windows cannot be shared by {world} processes")
         return StatefulDataLoader(
             ds,
             batch_size=self.batch_size,
-            sampler=EpochShuffleSampler(len(ds), self.seed, epoch=self._current_epoch()),
+            sampler=sampler,
             generator=g,
             collate_fn=collate_windows,
             num_workers=self.num_workers,
-            drop_last=len(ds) > self.batch_size,
+            drop_last=len(sampler) > self.batch_size,
         )
+
+    def _shard(self) -> tuple[int, int]:
+        """(rank, world size) that the training sampler shards by itself: the trainer's under
+        DDP with ``use_distributed_sampler: false`` (conf/trainer/ddp*.yaml), else (0, 1) (one
+        process, or Lightning wraps the sampler in its `DistributedSamplerWrapper`)."""
+        trainer = getattr(self, "trainer", None)
+        if trainer is None or trainer.world_size == 1:
+            return 0, 1
+        connector = getattr(trainer, "_accelerator_connector", None)
+        if getattr(connector, "use_distributed_sampler", True):
+            return 0, 1
+        return int(trainer.global_rank), int(trainer.world_size)
 
     def _current_epoch(self) -> int:
         """The trainer's epoch (restored from a checkpoint on a resume), 0 without a trainer."""

@@ -131,6 +131,8 @@ def run(cfg: DictConfig, run_dir: Path) -> dict[str, float]:
         ckpt_path = str(found) if found else None
         log.info("resuming from %s", ckpt_path or "scratch (no valid checkpoint)")
     trainer.fit(module, datamodule=dm, ckpt_path=ckpt_path)
+    if not trainer.is_global_zero:  # DDP: rank 0 alone evaluates and writes the outputs
+        return {}
 
     best = (
         getattr(trainer.checkpoint_callback, "best_model_path", "")
