@@ -47,7 +47,8 @@ def evaluate_method(
     """Estimate every sequence of every split and score it.
 
     Args:
-        method: has ``name`` and ``estimate(Sequence) -> Trajectory``.
+        method: has ``name`` and ``estimate(Sequence) -> Trajectory`` (and optionally
+            ``estimate_many(list[Sequence]) -> list[Trajectory]``, used when present).
         splits: split name -> sequences.
         out_dir: if given, TUM files go to
             ``out_dir/trajectories/<method>/<split>/<seq>[.gt].tum`` and per-frame errors to
@@ -72,9 +73,14 @@ def evaluate_method(
         recovery: list[float] = []
         base = None if out_dir is None else Path(out_dir) / "trajectories" / name / split
         trajectories[split] = {}
+        batched = None
+        if hasattr(method, "estimate_many"):  # e.g. a neural model: one batched pass
+            t0 = time.perf_counter()
+            batched = dict(zip([s.name for s in seqs], method.estimate_many(seqs), strict=True))
+            seconds += time.perf_counter() - t0
         for seq in seqs:
             t0 = time.perf_counter()
-            traj = method.estimate(seq)
+            traj = batched[seq.name] if batched is not None else method.estimate(seq)
             seconds += time.perf_counter() - t0
             frames += len(seq)
             trajectories[split][seq.name] = traj

@@ -51,6 +51,78 @@ def run_online(
     return poses, valid
 
 
+@torch.no_grad()
+def run_online_many(
+    model: RangingOdometry, preps: list[dict[str, torch.Tensor]], threads: int = 1
+) -> list[tuple[np.ndarray, np.ndarray]]:
+    """`run_online` over several sequences at once: one batched step per time step.
+
+    Sequences are padded to the longest (their last step repeated without ranges or IMU
+    samples, and the results cut back), anchors, tags and IMU samples per step as in training
+    (`datamodules.collate_windows`). Each sequence still starts from its own first ULS pose
+    and never sees another's data (graphs do not connect items of a batch); the poses equal
+    the one-by-one pass to float precision (tested).
+    """
+    from datamodules.windows import collate_windows
+
+    if not preps:
+        return []
+    was_training, n_threads = model.training, torch.get_num_threads()
+    torch.set_num_threads(threads)
+    model.eval()
+    lengths = [len(p["ranges"]) for p in preps]
+    T = max(lengths)
+    keys = [k for k in model.step_inputs]
+    items = []
+    for i, p in enumerate(preps):
+        model.check_inputs(p, f"sequence {i}")
+        item = {k: _pad_steps(p[k], T, k) for k in keys}
+        item.update({k: p[k] for k in STATIC_INPUTS})
+        items.append(item)
+    batch = collate_windows(items)
+    k0 = [first_valid_uls(p) for p in preps]
+    p0 = torch.stack([p["uls_pos_w"][k] for p, k in zip(preps, k0, strict=True)])
+    R0 = torch.stack([p["uls_R_w"][k] for p, k in zip(preps, k0, strict=True)])
+    f_b = None
+    if model.uses_imu:
+        f_b = torch.stack(
+            [
+                model.mean_specific_force(p["imu"][k], p["imu_mask"][k])
+                for p, k in zip(preps, k0, strict=True)
+            ]
+        )
+    state = model.initial_state(p0, R0, f_b=f_b)
+    static = {k: batch[k] for k in STATIC_INPUTS}
+    B = len(preps)
+    ps, Rs = torch.empty(B, T, 3), torch.empty(B, T, 3, 3)
+    for k in range(T):
+        x = dict(static)
+        for key in keys:
+            x[key] = batch[key][:, k]
+        state, _ = model.step(state, x)
+        ps[:, k], Rs[:, k] = state["p"], state["R"]
+    model.train(was_training)
+    torch.set_num_threads(n_threads)
+    out = []
+    for i, (p, n) in enumerate(zip(preps, lengths, strict=True)):
+        poses = pr_to_poses(ps[i, :n].double(), Rs[i, :n].double()).numpy()
+        if not np.isfinite(poses).all():
+            raise FloatingPointError(f"{model.name}: non-finite pose in an online pass ({i})")
+        out.append((poses, p["mask"].flatten(1).any(-1).numpy()))
+    return out
+
+
+def _pad_steps(v: torch.Tensor, T: int, key: str) -> torch.Tensor:
+    """Pad a per-step tensor to T steps by repeating its last step, without measurements."""
+    n = len(v)
+    if n == T:
+        return v
+    tail = v[-1:].expand(T - n, *v.shape[1:]).clone()
+    if key in ("mask", "imu_mask"):
+        tail = torch.zeros_like(tail)
+    return torch.cat([v, tail])
+
+
 class ModelMethod:
     """A trained model as a method of the evaluation runner (``estimate(Sequence)``)."""
 
@@ -65,3 +137,11 @@ class ModelMethod:
     def estimate(self, seq: Sequence) -> Trajectory:
         poses, valid = run_online(self.model, prepare_sequence(seq, self.uls))
         return Trajectory(seq.t, poses, valid)
+
+    def estimate_many(self, seqs: list[Sequence]) -> list[Trajectory]:
+        """All sequences in one batched online pass (`run_online_many`)."""
+        preps = [prepare_sequence(s, self.uls) for s in seqs]
+        return [
+            Trajectory(s.t, poses, valid)
+            for s, (poses, valid) in zip(seqs, run_online_many(self.model, preps), strict=True)
+        ]

@@ -96,3 +96,18 @@ def test_unreadable_checkpoint_is_a_clear_error(tmp_path):
         load_model(bad)
     with pytest.raises(FileNotFoundError, match="missing.ckpt"):
         load_model(tmp_path / "missing.ckpt")
+
+
+def test_batched_online_pass_equals_one_by_one(trained):
+    from nrio.training.online import run_online_many
+
+    root, ckpt = trained
+    model, info = load_model(ckpt)
+    seqs = [read_sequence(root / n) for n in ("a", "b", "c")]
+    seqs[1] = seqs[1].time_slice(0, 50)  # different lengths
+    preps = [prepare_sequence(s, info["prior_uls"]) for s in seqs]
+    many = run_online_many(model, preps)
+    for prep, (poses, valid) in zip(preps, many, strict=True):
+        ref, ref_valid = run_online(model, prep)
+        np.testing.assert_allclose(poses, ref, rtol=1e-5, atol=1e-4)  # float32 over 80 steps
+        np.testing.assert_array_equal(valid, ref_valid)
