@@ -11,6 +11,10 @@ Per step it does what the offline pipeline does for a whole sequence (`prepare_s
 samples since the previous step, then one `RangingOdometry.step`. The same inputs give the same
 poses as `run_online` (tested). Until ULS first solves a frame there is no estimate to start
 from: `step` returns the ULS pose and `valid` is False.
+
+The one-frame ULS runs in numpy (`nrio.lsq.frame.FrameSolver` from the linear initialisation
+of `solve_poses`, ported in `linear_init`): `solve_poses` is built for many frames, and on one
+frame its per-call torch overhead was most of a step (``uls_solver="torch"`` keeps it).
 """
 
 from __future__ import annotations
@@ -22,9 +26,10 @@ import roma
 import torch
 from hydra.utils import instantiate
 
-from nrio.geometry.nominal import NominalFrameTracker
+from nrio.geometry.nominal import NominalFrameTracker, principal_axes
 from nrio.geometry.rotations import pr_to_poses
-from nrio.lsq.uls import solve_poses
+from nrio.lsq.frame import FrameSolver, _matrix_to_quat, _quat_to_matrix
+from nrio.lsq.uls import STATUS_OK, solve_poses
 from nrio.models.fusion import RangingOdometry
 
 CHECKPOINT_KEY = "nrio"  # what NRIOModule adds to its checkpoints: the model's config
@@ -64,6 +69,8 @@ class Localizer:
             ``prior_uls``).
         first_step_dt: seconds assumed for the first step (default: 1 / the IMU span of it).
         max_imu_gap: integration weight cap of one IMU sample (as `imu_per_step`).
+        uls_solver: ``"frame"`` (numpy, default) or ``"torch"`` (`solve_poses` on one frame;
+            same results to the solver tolerance, several times slower).
     """
 
     def __init__(
@@ -76,6 +83,7 @@ class Localizer:
         uls: dict | None = None,
         first_step_dt: float | None = None,
         max_imu_gap: float = 0.1,
+        uls_solver: str = "frame",
     ):
         self.model = model.eval()
         self.anchors_w = np.asarray(anchors_w, dtype=np.float64)
@@ -94,6 +102,16 @@ class Localizer:
         }
         self._anchors_t = torch.from_numpy(self.anchors_w)
         self._tags_t = torch.from_numpy(self.tags_b)
+        if uls_solver not in ("frame", "torch"):
+            raise ValueError(f"uls_solver must be 'frame' or 'torch', not {uls_solver!r}")
+        self.uls_solver = uls_solver
+        self._no_uls = (
+            torch.zeros(1, 7, dtype=torch.float64),
+            torch.eye(3, dtype=f)[None],
+            torch.zeros(1, dtype=torch.bool),
+        )
+        if uls_solver == "frame":
+            self._frame = _FrameULS(self.anchors_w, self.tags_b, self.planar, height, self.uls)
         self.reset()
 
     @classmethod
@@ -111,7 +129,7 @@ class Localizer:
         self._tracker = NominalFrameTracker(self.anchors_w)
 
     # ------------------------------------------------------------------------ one step
-    @torch.no_grad()
+    @torch.inference_mode()
     def step(
         self,
         t: float,
@@ -138,32 +156,43 @@ class Localizer:
         ranges = np.where(mask, ranges, 0.0)
         f = self.dtype
         c, Rn = self._tracker.update(mask.any(axis=0))
-        uls = solve_poses(
-            torch.from_numpy(ranges)[None],
-            torch.from_numpy(mask)[None],
-            self._anchors_t,
-            self._tags_t,
-            planar=self.planar,
-            height=self.height,
-            **self.uls,
-        )
+        if self.state is not None and not self.model.use_ls:
+            # UG / IR-UG read the ULS pose only to start from: no solve once running.
+            uls_pose, uls_R, uls_valid = self._no_uls
+        elif self.uls_solver == "frame":
+            pose, ok = self._frame.solve(ranges, mask)
+            uls_pose = torch.from_numpy(pose)[None]
+            uls_R = torch.from_numpy(_quat_to_matrix(pose[3:])).to(f)[None]
+            uls_valid = torch.tensor([ok])
+        else:
+            uls = solve_poses(
+                torch.from_numpy(ranges)[None],
+                torch.from_numpy(mask)[None],
+                self._anchors_t,
+                self._tags_t,
+                planar=self.planar,
+                height=self.height,
+                **self.uls,
+            )
+            uls_pose, uls_valid = uls.poses, uls.valid
+            uls_R = roma.unitquat_to_rotmat(uls.poses[:, 3:]).to(f)
         x = dict(self._static)
         x.update(
             n_center=torch.from_numpy(c).to(f)[None],
             n_rot=torch.from_numpy(Rn).to(f)[None],
             ranges=torch.from_numpy(ranges).to(f)[None],
             mask=torch.from_numpy(mask)[None],
-            uls_pos_w=uls.poses[:, :3].to(f),
-            uls_R_w=roma.unitquat_to_rotmat(uls.poses[:, 3:]).to(f),
-            uls_valid=uls.valid,
+            uls_pos_w=uls_pose[:, :3].to(f),
+            uls_R_w=uls_R,
+            uls_valid=uls_valid,
         )
         dt = self._step_dt(t, imu_t)
         if self.model.uses_imu:
             x.update(self._imu_inputs(imu_t, imu, dt))
         self._t_prev = float(t)
         if self.state is None:
-            if not bool(uls.valid[0]):  # nothing to start from yet
-                return uls.poses[0].double().numpy()
+            if not bool(uls_valid[0]):  # nothing to start from yet
+                return uls_pose[0].double().numpy()
             f_b = None
             if self.model.uses_imu:
                 f_b = self.model.mean_specific_force(x["imu"], x["imu_mask"])
@@ -201,3 +230,101 @@ class Localizer:
             "imu_mask": torch.from_numpy(mask)[None],
             "step_dt": torch.tensor([dt], dtype=f),
         }
+
+
+# ------------------------------------------------------------------------ one-frame ULS
+class _FrameULS:
+    """`solve_poses` on one frame in numpy: its linear initialisation, then `FrameSolver`."""
+
+    def __init__(self, anchors_w, tags_b, planar: bool, height, uls: dict):
+        kw = dict(uls)
+        self.side = float(kw.pop("side", -1.0))
+        for k in ("dtype", "moments"):  # numerics of the batched solver only
+            kw.pop(k, None)
+        if kw.pop("init", None) is not None:
+            raise ValueError("the Localizer's ULS starts from its linear initialisation")
+        kw.setdefault("residual", "squared")
+        kw.setdefault("robust", None)
+        kw.setdefault("robust_scale", 0.1)
+        kw.setdefault("max_dop", 100.0)
+        self.solver = FrameSolver(anchors_w, tags_b, planar=planar, height=height, **kw)
+        self.anchors, self.tags = anchors_w, tags_b
+        self.planar, self.height = planar, height
+        self.axes = principal_axes(anchors_w)
+
+    def solve(self, ranges: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, bool]:
+        init = linear_init(
+            ranges, mask, self.anchors, self.tags, self.planar, self.height, self.side, self.axes
+        )
+        pose, status, _, _ = self.solver.solve(ranges, mask, init)
+        return pose, status == STATUS_OK
+
+
+def _linear_tags(ranges, mask, anchors, tags_z=None):
+    """`nrio.lsq.uls._linear_tag_positions` for one frame: q [M,3], usable [M], last unknown."""
+    w = mask.astype(np.float64)
+    if tags_z is not None:
+        a_xy = anchors[:, :2]
+        dz2 = (tags_z[:, None] - anchors[None, :, 2]) ** 2
+        rows = np.concatenate([-2 * a_xy, np.ones((len(anchors), 1))], axis=1)
+        b = ranges**2 - dz2 - (a_xy**2).sum(-1)
+        need = 3
+    else:
+        rows = np.concatenate([-2 * anchors, np.ones((len(anchors), 1))], axis=1)
+        b = ranges**2 - (anchors**2).sum(-1)
+        need = 4
+    n = rows.shape[1]
+    AtA = (w @ (rows[:, :, None] * rows[:, None, :]).reshape(len(rows), -1)).reshape(-1, n, n)
+    Atb = (w * b) @ rows
+    scale = np.maximum(np.einsum("mii->m", AtA) / n, 1.0)[:, None, None]
+    sol = np.linalg.solve(AtA + 1e-9 * scale * np.eye(n), Atb[..., None])[..., 0]
+    usable = mask.sum(-1) >= need
+    if tags_z is not None:
+        q = np.concatenate([sol[:, :2], tags_z[:, None]], axis=1)
+    else:
+        q = sol[:, :3]
+    return np.where(usable[:, None], q, 0.0), usable, sol[:, -1]
+
+
+def linear_init(ranges, mask, anchors, tags_b, planar, height, side=-1.0, axes=None):
+    """The initial pose [7] of `solve_poses` (`nrio.lsq.uls._initial_state`) for one frame."""
+    centroid = anchors.mean(0)
+    if planar:
+        q, usable, _ = _linear_tags(ranges, mask, anchors, tags_b[:, 2] + height)
+        w = usable.astype(np.float64)
+        wsum = max(w.sum(), 1e-12)
+        q_c = (w[:, None] * q[:, :2]).sum(0) / wsum
+        t_c = (w @ tags_b[:, :2]) / wsum
+        qd, td = q[:, :2] - q_c, tags_b[:, :2] - t_c
+        cross = (w * (td[:, 0] * qd[:, 1] - td[:, 1] * qd[:, 0])).sum()
+        dot = (w * (td * qd).sum(-1)).sum()
+        yaw = float(np.arctan2(cross, dot)) if w.sum() >= 2 else 0.0
+        c, s = np.cos(yaw), np.sin(yaw)
+        xy = q_c - np.array([c * t_c[0] - s * t_c[1], s * t_c[0] + c * t_c[1]])
+        if w.sum() == 0:
+            xy = centroid[:2]
+        return np.array([xy[0], xy[1], height, 0.0, 0.0, np.sin(yaw / 2), np.cos(yaw / 2)])
+    center, R_f, spread = principal_axes(anchors) if axes is None else axes
+    a_f = (anchors - center) @ R_f
+    if spread[2] >= 0.1 * spread[1]:
+        q_f, usable, _ = _linear_tags(ranges, mask, a_f)
+    else:
+        q_f, usable, s2 = _linear_tags(ranges, mask, a_f, tags_z=np.zeros(len(tags_b)))
+        h = side * np.sqrt(np.maximum(s2 - (q_f[:, :2] ** 2).sum(-1), 0.0))
+        q_f = np.concatenate([q_f[:, :2], h[:, None]], axis=1)
+    q = q_f @ R_f.T + center
+    w = usable.astype(np.float64)
+    n = w.sum()
+    R = np.eye(3)
+    if n >= 3:  # weighted Kabsch: q ~ R tags + p
+        wn = w / n
+        mt, mq = wn @ tags_b, wn @ q
+        U, _, Vt = np.linalg.svd(((q - mq) * wn[:, None]).T @ (tags_b - mt))
+        D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt)) or 1.0])
+        R = U @ D @ Vt
+        p = mq - R @ mt
+    elif n > 0:  # rotation unknown: identity, the body on the tags
+        p = (w @ q) / n - R @ (w @ tags_b) / n
+    else:
+        p = centroid
+    return np.concatenate([p, _matrix_to_quat(R)])

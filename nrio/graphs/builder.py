@@ -46,7 +46,10 @@ def build_graphs(
 
     Returns:
         HeteroData with ``x`` per node type, the four edge types, and ``anchor.batch``,
-        ``tag.batch`` (item index of each node) and ``num_items``.
+        ``tag.batch`` (item index of each node), ``num_items`` and ``single_source``: True,
+        the structure `UWBGraphNet`'s fused path relies on (the sources of anchor -> tag and
+        tag -> body are their source nodes in order; tag -> anchor and body -> tag have one
+        edge per target node, in the targets' order).
     """
     B, M, A = mask.shape
     mask = mask & tag_valid[:, :, None]
@@ -74,6 +77,7 @@ def build_graphs(
     data[TAG_TO_BODY].edge_index = t2b
     data[BODY_TO_TAG].edge_index = t2b.flip(0)
     data.num_items = B
+    data.single_source = True
     return data
 
 

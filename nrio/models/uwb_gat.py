@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 from torch_geometric.data import HeteroData
 from torch_geometric.nn import GATConv, HeteroConv
 
-from nrio.graphs.builder import EDGE_TYPES
+from nrio.graphs.builder import ANCHOR_TO_TAG, EDGE_TYPES, TAG_TO_BODY
 
 NODE_TYPES = ("anchor", "tag", "body")
 
@@ -36,6 +37,16 @@ class UWBGraphNet(nn.Module):
         heads: attention heads per GATConv (concatenated to ``hidden``).
         dropout: attention dropout.
         aggr: how HeteroConv merges the messages of different edge types into one node type.
+        fast: compute the layers with the fused path (`_forward_fast`) on graphs of
+            `nrio.graphs.builder.build_graphs`; False always runs the PyG modules. Both use the
+            same parameters and agree to float rounding (tests/models/test_fast_paths.py).
+
+    The fused path: in a graph of `build_graphs` every anchor node has one tag and every tag one
+    body, so the tag -> anchor and body -> tag attentions are softmaxes over a single edge
+    (exactly 1): those messages are the source's projection gathered. The two real attentions
+    (anchor -> tag, tag -> body) are segment softmaxes over index_add / scatter_reduce. The
+    attention vectors are folded into the projection weights and all projections of one node
+    type are one matmul per layer (the fused weights are cached while gradients are off).
     """
 
     def __init__(
@@ -48,8 +59,13 @@ class UWBGraphNet(nn.Module):
         heads: int = 4,
         dropout: float = 0.0,
         aggr: str = "sum",
+        fast: bool = True,
     ):
         super().__init__()
+        self.hidden, self.heads, self.dropout, self.aggr = hidden, heads, dropout, aggr
+        self.fast = fast
+        self._plan_cache: tuple[tuple, list] | None = None
+        self._plan_params: list[Tensor] | None = None
         if hidden % heads:
             raise ValueError(f"hidden ({hidden}) must be a multiple of heads ({heads})")
         dims = {"anchor": anchor_dim, "tag": tag_dim, "body": body_dim}
@@ -82,9 +98,119 @@ class UWBGraphNet(nn.Module):
 
     def forward(self, graph: HeteroData) -> Tensor:
         """Returns [B, 6]: translation correction (3) and rotation-vector correction (3) in N."""
+        if self._fast_ok(graph):
+            return self._forward_fast(graph)
+        return self._forward_pyg(graph)
+
+    def _forward_pyg(self, graph: HeteroData) -> Tensor:
         x = {t: self.encoders[t](graph[t].x) for t in NODE_TYPES}
         edges = {et: graph[et].edge_index for et in EDGE_TYPES}
         for conv, norms in zip(self.convs, self.norms, strict=True):
             out = conv(x, edges)
             x = {t: norms[t](x[t] + self.act(out[t])) if t in out else x[t] for t in NODE_TYPES}
         return self.head(torch.cat([x["body"], graph["body"].x], dim=-1))
+
+    # ---------------------------------------------------------------------- fused path
+    def _fast_ok(self, graph: HeteroData) -> bool:
+        return (
+            self.fast
+            and self.aggr == "sum"
+            and not (self.training and self.dropout > 0)  # PyG's dropout draws per edge
+            and bool(getattr(graph, "single_source", False))
+        )
+
+    def _plans(self) -> list[dict]:
+        """Per layer, per node type: the fused projection weights (rows: see `_fuse`)."""
+        if torch.is_grad_enabled():
+            self._plan_cache = None
+            return [self._fuse(conv) for conv in self.convs]
+        if self._plan_params is None:
+            self._plan_params = list(self.convs.parameters())
+        key = tuple((p.data_ptr(), p._version) for p in self._plan_params)
+        if self._plan_cache is None or self._plan_cache[0] != key:
+            self._plan_cache = (key, [self._fuse(conv) for conv in self.convs])
+        return self._plan_cache[1]
+
+    def _fuse(self, conv: HeteroConv) -> dict:
+        H = self.heads
+        a2t, t2a, t2b, b2t = (conv.convs[et] for et in EDGE_TYPES)
+
+        def fold(lin: nn.Module, att: Tensor) -> Tensor:  # [H, in]: att_h . (W x)_h
+            W = lin.weight
+            return (att.reshape(H, -1, 1) * W.reshape(H, -1, W.shape[-1])).sum(1)
+
+        return {
+            "convs": (a2t, t2a, t2b, b2t),
+            # anchor: [a2t source projection | a2t source attention]
+            "anchor": torch.cat([a2t.lin_src.weight, fold(a2t.lin_src, a2t.att_src)]),
+            # tag: [t2a source | t2b source | t2b source attention | a2t target attention]
+            "tag": torch.cat(
+                [
+                    t2a.lin_src.weight,
+                    t2b.lin_src.weight,
+                    fold(t2b.lin_src, t2b.att_src),
+                    fold(a2t.lin_dst, a2t.att_dst),
+                ]
+            ),
+            # body: [b2t source | t2b target attention]
+            "body": torch.cat([b2t.lin_src.weight, fold(t2b.lin_dst, t2b.att_dst)]),
+        }
+
+    def _attend(self, conv: GATConv, h: Tensor, a_src: Tensor, a_dst: Tensor, dst: Tensor):
+        """GATConv's message passing for edges e = (e -> dst[e]) (edge e's source is node e):
+        h [E, hidden] source projections, a_src [E, H], a_dst [N, H] -> [N, hidden]."""
+        H, N = self.heads, a_dst.shape[0]
+        e = F.leaky_relu(a_src + a_dst[dst], conv.negative_slope)
+        idx = dst[:, None].expand(-1, H)
+        e_max = e.new_zeros(N, H).scatter_reduce(0, idx, e.detach(), "amax", include_self=False)
+        p = (e - e_max[dst]).exp()
+        alpha = p / (p.new_zeros(N, H).index_add(0, dst, p) + 1e-16)[dst]
+        msg = alpha[..., None] * h.view(len(h), H, h.shape[-1] // H)
+        return msg.new_zeros(N, H, msg.shape[-1]).index_add(0, dst, msg).view(N, -1) + conv.bias
+
+    def _forward_fast(self, graph: HeteroData) -> Tensor:
+        hid, H = self.hidden, self.heads
+        x = {t: _run_mlp(self.encoders[t], graph[t].x) for t in NODE_TYPES}
+        tag_of_anchor = graph[ANCHOR_TO_TAG].edge_index[1]  # sources: the anchor nodes in order
+        body_of_tag = graph[TAG_TO_BODY].edge_index[1]  # sources: the tag nodes in order
+        for norms, plan in zip(self.norms, self._plans(), strict=True):
+            a2t, t2a, t2b, b2t = plan["convs"]
+            pa = F.linear(x["anchor"], plan["anchor"])
+            pt = F.linear(x["tag"], plan["tag"])
+            pb = F.linear(x["body"], plan["body"])
+            out = {
+                # one source per target: the softmax is 1, the message the source's projection
+                "anchor": pt[:, :hid][tag_of_anchor] + t2a.bias,
+                "tag": self._attend(
+                    a2t, pa[:, :hid], pa[:, hid:], pt[:, 2 * hid + H :], tag_of_anchor
+                )
+                + (pb[:, :hid][body_of_tag] + b2t.bias),
+                "body": self._attend(
+                    t2b,
+                    pt[:, hid : 2 * hid],
+                    pt[:, 2 * hid : 2 * hid + H],
+                    pb[:, hid:],
+                    body_of_tag,
+                ),
+            }
+            x = {t: _layer_norm(norms[t], x[t] + F.elu(out[t])) for t in NODE_TYPES}
+        # Parameters without effect on the output (the single-edge attentions, the last layer's
+        # projections that never reach the body) may get zero or no gradient where PyG's path
+        # gives them ~1e-16 or none: their values never change an output.
+        return _run_mlp(self.head, torch.cat([x["body"], graph["body"].x], dim=-1))
+
+
+def _run_mlp(seq: nn.Sequential, x: Tensor) -> Tensor:
+    """``seq(x)`` without the per-module call overhead (Linear and ELU layers)."""
+    for layer in seq:
+        if type(layer) is nn.Linear:
+            x = F.linear(x, layer.weight, layer.bias)
+        elif type(layer) is nn.ELU and layer.alpha == 1.0:
+            x = F.elu(x)
+        else:
+            x = layer(x)
+    return x
+
+
+def _layer_norm(norm: nn.LayerNorm, x: Tensor) -> Tensor:
+    return F.layer_norm(x, norm.normalized_shape, norm.weight, norm.bias, norm.eps)

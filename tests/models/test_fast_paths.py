@@ -1,0 +1,148 @@
+"""The fast paths agree with the reference ones: the fused GAT layers with PyG's modules, the
+Localizer's numpy ULS with the batched torch solver."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from nrio.data.synthetic import make_sequence
+from nrio.graphs.builder import build_graphs
+from nrio.localizer import _FrameULS, linear_init
+from nrio.lsq.uls import solve_poses
+from nrio.models.uwb_gat import UWBGraphNet
+
+
+def _graph(B=6, M=3, A=8, F=14, E=4, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    mask = torch.rand(B, M, A, generator=g) < 0.6
+    mask[0] = False  # a graph without any anchor node
+    mask[2, 1] = False  # a tag without anchors
+    tag_valid = torch.ones(B, M, dtype=torch.bool)
+    tag_valid[1, 2] = False  # padding
+    return build_graphs(
+        torch.randn(B, A, 3, generator=g),
+        torch.rand(B, M, A, generator=g) * 5,
+        mask,
+        torch.randn(B, M, 3, generator=g),
+        tag_valid,
+        torch.randn(B, F, generator=g),
+        anchor_extra=torch.randn(B, M, A, E, generator=g),
+    )
+
+
+def _net(seed=0, **kw):
+    torch.manual_seed(seed)
+    net = UWBGraphNet(8, 3, 14, **kw)
+    torch.nn.init.normal_(net.head[-1].weight)  # the zero-initialised head would hide errors
+    return net
+
+
+@pytest.mark.parametrize("hidden,heads,layers", [(64, 4, 4), (32, 1, 2), (48, 3, 3)])
+def test_fused_gat_equals_pyg_forward(hidden, heads, layers):
+    net = _net(hidden=hidden, heads=heads, layers=layers).eval()
+    g = _graph()
+    with torch.no_grad():
+        ref = net._forward_pyg(g)
+        fast = net(g)
+        again = net(g)  # the cached fused weights
+    assert getattr(g, "single_source", False)
+    torch.testing.assert_close(fast, ref, rtol=1e-5, atol=1e-5 * ref.abs().max().item())
+    torch.testing.assert_close(again, fast, rtol=0, atol=0)
+
+
+def test_fused_gat_on_a_batch_without_anchor_nodes():
+    net = _net().train()
+    g0 = build_graphs(
+        torch.zeros(2, 8, 3),
+        torch.zeros(2, 3, 8),
+        torch.zeros(2, 3, 8, dtype=torch.bool),
+        torch.randn(2, 3, 3),
+        torch.ones(2, 3, dtype=torch.bool),
+        torch.randn(2, 14),
+        anchor_extra=torch.zeros(2, 3, 8, 4),
+    )
+    assert g0["anchor"].x.shape[0] == 0
+    torch.testing.assert_close(net(g0), net._forward_pyg(g0), rtol=1e-5, atol=1e-5)
+
+
+def test_fused_gat_gradients_equal_pyg():
+    net = _net().train()
+    g = _graph(seed=1)
+    params = list(net.parameters())
+    ref = torch.autograd.grad(net._forward_pyg(g).square().sum(), params, allow_unused=True)
+    fast = torch.autograd.grad(net._forward_fast(g).square().sum(), params, allow_unused=True)
+    for (name, _), a, b in zip(net.named_parameters(), ref, fast, strict=True):
+        # parameters without effect on the output: no gradient / ~0 in either path
+        a = torch.zeros(()) if a is None else a
+        b = torch.zeros(()) if b is None else b
+        scale = max(a.abs().max().item(), b.abs().max().item(), 1e-6)
+        assert (a - b).abs().max().item() <= 1e-4 * scale + 1e-9, name
+
+
+def test_fused_cache_follows_parameter_updates():
+    net = _net().eval()
+    g = _graph()
+    with torch.no_grad():
+        net(g)
+        net.convs[0].convs[("anchor", "measures", "tag")].att_src.add_(0.5)
+        torch.testing.assert_close(net(g), net._forward_pyg(g), rtol=1e-5, atol=1e-4)
+
+
+def test_fallbacks_to_pyg():
+    g = _graph()
+    net = _net(dropout=0.5).train()  # attention dropout: PyG's per-edge draws
+    assert not net._fast_ok(g)
+    net = _net(aggr="mean")
+    assert not net._fast_ok(g)
+    net = _net(fast=False)
+    assert not net._fast_ok(g)
+
+
+@pytest.mark.parametrize("planar", [True, False])
+@pytest.mark.parametrize(
+    "uls", [{"residual": "squared"}, {"residual": "range", "robust": "huber", "robust_scale": 0.2}]
+)
+def test_frame_uls_equals_solve_poses(planar, uls):
+    seq = make_sequence(T=60, planar=planar, noise=0.03, seed=3, with_imu=False)
+    res = solve_poses(
+        torch.from_numpy(seq.ranges),
+        torch.from_numpy(seq.mask),
+        torch.from_numpy(seq.anchors_w),
+        torch.from_numpy(seq.tags_b),
+        planar=planar,
+        height=seq.meta.height,
+        **uls,
+    )
+    frame = _FrameULS(seq.anchors_w, seq.tags_b, planar, seq.meta.height, uls)
+    for k in range(len(seq.t)):
+        pose, ok = frame.solve(np.where(seq.mask[k], seq.ranges[k], 0.0), seq.mask[k])
+        assert ok == bool(res.valid[k])
+        if ok:
+            ref = res.poses[k].numpy()
+            np.testing.assert_allclose(pose[:3], ref[:3], atol=1e-5)
+            assert abs(abs(pose[3:] @ ref[3:]) - 1) < 1e-8
+
+
+@pytest.mark.parametrize("planar", [True, False])
+def test_linear_init_equals_the_batched_one(planar):
+    from nrio.lsq.uls import _initial_state
+
+    seq = make_sequence(T=30, planar=planar, noise=0.03, seed=5, with_imu=False)
+    h = seq.meta.height
+    st = _initial_state(
+        torch.from_numpy(seq.ranges),
+        torch.from_numpy(seq.mask),
+        torch.from_numpy(seq.anchors_w),
+        torch.from_numpy(seq.tags_b),
+        planar,
+        h,
+        None,
+        -1.0,
+    )
+    ref = st.poses().numpy()
+    for k in range(len(seq.t)):
+        pose = linear_init(seq.ranges[k], seq.mask[k], seq.anchors_w, seq.tags_b, planar, h)
+        np.testing.assert_allclose(pose[:3], ref[k, :3], atol=1e-6)
+        assert abs(abs(pose[3:] @ ref[k, 3:]) - 1) < 1e-6
