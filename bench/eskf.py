@@ -23,7 +23,6 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 os.environ.setdefault("MKL_NUM_THREADS", "1")
 
 import argparse  # noqa: E402
-import dataclasses  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
@@ -33,13 +32,12 @@ import torch  # noqa: E402
 from scipy.stats import chi2  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _results import machine, update_section  # noqa: E402
+from _results import machine, nearest_anchors, update_section  # noqa: E402
 
 from nrio.baselines.eskf import ESKF, gaussian_scene, pose_nees, prepare  # noqa: E402
 from nrio.baselines.uls import ULS  # noqa: E402
 from nrio.data.folder import read_split  # noqa: E402
 from nrio.evaluation.metrics import frame_errors  # noqa: E402
-from nrio.geometry.poses import tag_positions_w  # noqa: E402
 from nrio.sim.generate import Simulator, ensure_dataset  # noqa: E402
 from nrio.sim.labels import read_labels, read_splits  # noqa: E402
 
@@ -49,21 +47,10 @@ def rmse(x) -> float:
 
 
 # ------------------------------------------------------------------------------- latency
-def full_step_sequence(seq, n_anchors: int = 9, sigma: float = 0.05, seed: int = 0):
-    """``seq`` with every tag ranging the ``n_anchors`` anchors nearest to the body (36 ranges)."""
-    rng = np.random.default_rng(seed)
-    gt = seq.gt_at_steps()
-    q = tag_positions_w(gt, seq.tags_b)
-    d = np.linalg.norm(q[:, :, None] - seq.anchors_w[None, None], axis=-1)
-    near = np.argsort(np.linalg.norm(gt[:, None, :3] - seq.anchors_w[None], axis=-1), axis=1)
-    mask = np.zeros(d.shape, dtype=bool)
-    np.put_along_axis(mask, near[:, None, :n_anchors].repeat(seq.num_tags, 1), True, axis=2)
-    ranges = d + 0.1 + sigma * rng.standard_normal(d.shape)
-    return dataclasses.replace(seq, ranges=np.where(mask, ranges, 0.0), mask=mask)
 
 
 def bench_latency(update: str, repeats: int = 5) -> dict:
-    seq = full_step_sequence(Simulator("tunnel", seed=0).sequence("val", 0).sequence)
+    seq = nearest_anchors(Simulator("tunnel", seed=0).sequence("val", 0).sequence)
     m = ESKF(update=update)
     traj = m.estimate(seq)  # the filter's own run (for the per-step total below)
     t0 = time.perf_counter()

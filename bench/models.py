@@ -31,7 +31,6 @@ os.environ.setdefault("OMP_NUM_THREADS", "2")
 os.environ.setdefault("MKL_NUM_THREADS", "2")
 
 import argparse  # noqa: E402
-import dataclasses  # noqa: E402
 import resource  # noqa: E402
 import subprocess  # noqa: E402
 import sys  # noqa: E402
@@ -46,7 +45,7 @@ from hydra import compose, initialize_config_dir  # noqa: E402
 from hydra.utils import instantiate  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _results import machine, update_section  # noqa: E402
+from _results import machine, nearest_anchors, update_section  # noqa: E402
 
 from nrio.config import config_dir  # noqa: E402
 from nrio.geometry.poses import tag_positions_w  # noqa: E402
@@ -79,17 +78,6 @@ def pct(x, q) -> float:
 
 
 # ------------------------------------------------------------------------------- latency
-def nearest_anchors(seq, n_anchors: int = 9, sigma: float = 0.05, seed: int = 0):
-    """``seq`` with every tag ranging the ``n_anchors`` anchors nearest to the body."""
-    rng = np.random.default_rng(seed)
-    gt = seq.gt_at_steps()
-    q = tag_positions_w(gt, seq.tags_b)
-    d = np.linalg.norm(q[:, :, None] - seq.anchors_w[None, None], axis=-1)
-    near = np.argsort(np.linalg.norm(gt[:, None, :3] - seq.anchors_w[None], axis=-1), axis=1)
-    mask = np.zeros(d.shape, dtype=bool)
-    np.put_along_axis(mask, near[:, None, :n_anchors].repeat(seq.num_tags, 1), True, axis=2)
-    ranges = d + 0.1 + sigma * rng.standard_normal(d.shape)
-    return dataclasses.replace(seq, ranges=np.where(mask, ranges, 0.0), mask=mask)
 
 
 def stream_inputs(seq):

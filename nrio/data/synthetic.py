@@ -64,3 +64,35 @@ def make_sequence(
         meta=Meta(planar=planar, height=height if planar else None),
         **kw,
     )
+
+
+def write_tiny_dataset(
+    root, T: int = 120, names: tuple[str, str, str] = ("a", "b", "c"), **kw
+) -> list[str]:
+    """Write three short synthetic sequences (train, val, test) in the generic format.
+
+    Returns the `nrio-train` / `nrio-eval` overrides that use them (``data=folder
+    data.root=ROOT data.train=[a] data.val=[b] data.test=[c]``): a dataset for smoke runs and
+    tests. ``kw`` goes to `make_sequence` (default: planar, 2 cm range noise).
+    """
+    from pathlib import Path
+
+    from nrio.data.folder import write_sequence
+
+    root = Path(root)
+    kw = {"planar": True, "noise": 0.02, **kw}
+    for i, name in enumerate(names):
+        write_sequence(make_sequence(T=T, seed=i, name=name, **kw), root / name)
+    return tiny_dataset_overrides(root, names)
+
+
+def tiny_dataset_overrides(root, names: tuple[str, str, str] = ("a", "b", "c")) -> list[str]:
+    """The overrides of `write_tiny_dataset`'s sequences under ``root``."""
+    train, val, test = names
+    return [
+        "data=folder",
+        f"data.root={root}",
+        f"data.train=[{train}]",
+        f"data.val=[{val}]",
+        f"data.test=[{test}]",
+    ]

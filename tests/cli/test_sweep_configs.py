@@ -13,8 +13,7 @@ import pytest
 from hydra import compose, initialize_config_dir
 
 from nrio.config import config_dir
-from nrio.data.folder import write_sequence
-from nrio.data.synthetic import make_sequence
+from nrio.data.synthetic import write_tiny_dataset
 from nrio.evaluation.compare import compare
 
 
@@ -33,21 +32,14 @@ def test_optuna_sweep_config_composes():
 @pytest.mark.slow  # ~45 s on 2 cores: two processes each import torch and train a tiny model
 def test_joblib_multirun_then_compare(tmp_path):
     pytest.importorskip("hydra_plugins.hydra_joblib_launcher")
-    root = tmp_path / "data"
-    for i, name in enumerate(("a", "b", "c")):
-        seq = make_sequence(T=120, planar=True, noise=0.02, seed=i, name=name)
-        write_sequence(seq, root / name)
+    data = write_tiny_dataset(tmp_path / "data")
     sweep = tmp_path / "multirun"
     cmd = [
         sys.executable,
         "-m",
         "nrio.cli.train",
         "-m",
-        "data=folder",
-        f"data.root={root}",
-        "data.train=[a]",
-        "data.val=[b]",
-        "data.test=[c]",
+        *data,
         "debug=smoke",
         "logger=tensorboard",
         "threads=1",

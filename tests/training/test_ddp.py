@@ -24,8 +24,7 @@ from pathlib import Path
 
 import pytest
 
-from nrio.data.folder import write_sequence
-from nrio.data.synthetic import make_sequence
+from nrio.data.synthetic import tiny_dataset_overrides, write_tiny_dataset
 from nrio.training.checkpoint_io import load_checkpoint
 
 NO_NOISE = [
@@ -42,10 +41,7 @@ NO_NOISE = [
 @pytest.fixture(scope="module")
 def root(tmp_path_factory) -> Path:
     root = tmp_path_factory.mktemp("ddp")
-    for i, name in enumerate(("a", "b", "c")):
-        write_sequence(
-            make_sequence(T=120, planar=True, noise=0.02, seed=i, name=name), root / name
-        )
+    write_tiny_dataset(root)
     return root
 
 
@@ -55,11 +51,7 @@ def _train(root: Path, run_dir: Path, *extra: str) -> dict:
         sys.executable,
         "-m",
         "nrio.cli.train",
-        "data=folder",
-        f"data.root={root}",
-        "data.train=[a]",
-        "data.val=[b]",
-        "data.test=[c]",
+        *tiny_dataset_overrides(root),
         "logger=none",
         "model.graph_net.hidden=16",
         "model.graph_net.heads=2",

@@ -13,8 +13,7 @@ from hydra import compose, initialize_config_dir
 import nrio.cli.train as train_cli
 from datamodules.windows import EpochShuffleSampler
 from nrio.config import config_dir
-from nrio.data.folder import write_sequence
-from nrio.data.synthetic import make_sequence
+from nrio.data.synthetic import tiny_dataset_overrides, write_tiny_dataset
 from nrio.training.checkpoint_io import load_checkpoint
 from nrio.training.resume import RNGStateCallback, capture_rng_state, restore_rng_state
 
@@ -31,10 +30,7 @@ EVERY = 3
 @pytest.fixture(scope="module")
 def root(tmp_path_factory) -> Path:
     root = tmp_path_factory.mktemp("resume")
-    for i, name in enumerate(("a", "b", "c")):
-        write_sequence(
-            make_sequence(T=120, planar=True, noise=0.02, seed=i, name=name), root / name
-        )
+    write_tiny_dataset(root)
     return root
 
 
@@ -47,11 +43,7 @@ def _keep_threads():
 
 def _cfg(root: Path, *extra: str):
     over = [
-        "data=folder",
-        f"data.root={root}",
-        "data.train=[a]",
-        "data.val=[b]",
-        "data.test=[c]",
+        *tiny_dataset_overrides(root),
         "debug=smoke",
         "threads=1",
         "trainer.max_epochs=2",

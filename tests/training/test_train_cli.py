@@ -11,8 +11,7 @@ from hydra.utils import instantiate
 
 from nrio.cli.train import build, run
 from nrio.config import config_dir
-from nrio.data.folder import write_sequence
-from nrio.data.synthetic import make_sequence
+from nrio.data.synthetic import tiny_dataset_overrides, write_tiny_dataset
 
 CONF = Path(config_dir())
 GROUPS = [
@@ -32,10 +31,7 @@ GROUPS = [
 @pytest.fixture(scope="module")
 def tiny_root(tmp_path_factory) -> Path:
     root = tmp_path_factory.mktemp("tiny")
-    for i, name in enumerate(("a", "b", "c")):
-        write_sequence(
-            make_sequence(T=120, planar=True, noise=0.02, seed=i, name=name), root / name
-        )
+    write_tiny_dataset(root)
     return root
 
 
@@ -45,15 +41,7 @@ def _compose(overrides: list[str]):
 
 
 def _tiny(root: Path, *extra: str) -> list[str]:
-    return [
-        "data=folder",
-        f"data.root={root}",
-        "data.train=[a]",
-        "data.val=[b]",
-        "data.test=[c]",
-        "debug=smoke",
-        *extra,
-    ]
+    return [*tiny_dataset_overrides(root), "debug=smoke", *extra]
 
 
 @pytest.mark.parametrize("group", GROUPS)
