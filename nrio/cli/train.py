@@ -177,8 +177,10 @@ def run(cfg: DictConfig, run_dir: Path) -> dict[str, float]:
             "seed": cfg.seed,
             **{k: v for k, v in OmegaConf.to_container(cfg.windows).items()},
         }
+        # variant-neutral tags (the model is an hparam), so that the hparams tab of a sweep
+        # lines up every variant's final figures in the same columns
         final = {
-            f"final/{k}": v
+            f"final/{k[len(name) + 1 :]}": v
             for k, v in metrics.items()
             if k.startswith(f"{name}/") and k.count("/") == 2
         }
