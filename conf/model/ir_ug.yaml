@@ -6,3 +6,6 @@ defaults:
   - _self_
 name: ir_ug
 velocity_gain: 0.2   # initial gain of the velocity correction (learned; see fusion.py)
+bias_gain: 0.02      # initial gain of the accelerometer-bias correction (learned)
+max_speed: 20.0      # m/s, bound on the carried velocity
+max_accel_bias: 1.0  # m/s^2 per axis, bound on the carried accelerometer bias

@@ -66,6 +66,9 @@ class RangingOdometry(nn.Module):
     bias_gain: initial gain of the acceleration-bias correction (IR variants; learned, per
         axis): with it the velocity state is an alpha-beta-gamma filter's, which a constant
         accelerometer bias cannot drag away.
+    max_speed, max_accel_bias: physical bounds (m/s, m/s^2 per axis) on the carried velocity
+        and bias (IR variants): a wrong graph correction fed back through the gains can
+        otherwise grow the state without bound (seen once in the tunnel: a 1e11 m estimate).
     """
 
     def __init__(
@@ -80,6 +83,8 @@ class RangingOdometry(nn.Module):
         residual_scale: float = 0.1,
         velocity_gain: float = 0.2,
         bias_gain: float = 0.02,
+        max_speed: float = 20.0,
+        max_accel_bias: float = 1.0,
     ):
         super().__init__()
         self.name = name
@@ -96,6 +101,7 @@ class RangingOdometry(nn.Module):
         self.graph_net = graph_net(
             anchor_dim=ANCHOR_DIM + 4 * int(prior_residual), tag_dim=TAG_DIM, body_dim=body_dim
         )
+        self.max_speed, self.max_accel_bias = float(max_speed), float(max_accel_bias)
         if inertial is not None:
             self.velocity_gain_logit = nn.Parameter(_logit(velocity_gain).expand(3).clone())
             self.bias_gain_logit = nn.Parameter(_logit(bias_gain).expand(3).clone())
@@ -220,8 +226,11 @@ class RangingOdometry(nn.Module):
             gain = torch.sigmoid(self.velocity_gain_logit)
             innovation = (p_new_w - p_w) / dt  # the graph's correction of the prior, per second
             v_pred = state["v"] + ir["accel"] * dt  # accel: bias-corrected by the IR
-            new_state["v"] = v_pred + gain * innovation
-            new_state["b"] = state["b"] - torch.sigmoid(self.bias_gain_logit) * innovation / dt
+            v = v_pred + gain * innovation
+            speed = v.norm(dim=-1, keepdim=True)
+            new_state["v"] = v * (self.max_speed / speed.clamp_min(self.max_speed))
+            b = state["b"] - torch.sigmoid(self.bias_gain_logit) * innovation / dt
+            new_state["b"] = b.clamp(-self.max_accel_bias, self.max_accel_bias)
             new_state["h"] = ir["h"]
         outputs.update(
             p_w=p_new_w,

@@ -143,3 +143,17 @@ def test_ir_variant_without_imu_is_a_clear_error():
     seq = make_sequence(T=30, planar=False, seed=0, name="no_imu_here")
     with pytest.raises(ValueError, match="needs IMU"):
         run_online(_ir_model(), prepare_sequence(seq))
+
+
+def test_carried_velocity_and_bias_stay_bounded(flight):
+    """A wildly wrong graph correction cannot grow the IR state without bound."""
+    _, prep = flight
+    model = _ir_model(True, feat_dim=4).double()
+    torch.nn.init.normal_(model.graph_net.head[-1].weight, std=50.0)  # absurd corrections
+    state = model.initial_state(prep["gt_p_w"][:1], prep["gt_R_w"][:1])
+    static = {k: prep[k][None] for k in ("anchors_w", "tags_b", "tag_valid", "planar", "height")}
+    for k in range(40):
+        x = dict(static, **{key: prep[key][k][None] for key in model.step_inputs})
+        state, _ = model.step(state, x)
+    assert state["v"].norm() <= model.max_speed + 1e-9
+    assert state["b"].abs().max() <= model.max_accel_bias + 1e-12
