@@ -31,6 +31,7 @@ from nrio.geometry.rotations import pr_to_poses
 from nrio.lsq.frame import FrameSolver, _matrix_to_quat, _quat_to_matrix
 from nrio.lsq.uls import STATUS_OK, solve_poses
 from nrio.models.fusion import RangingOdometry
+from nrio.training.prepare import imu_sample_weights
 
 CHECKPOINT_KEY = "nrio"  # what NRIOModule adds to its checkpoints: the model's config
 
@@ -220,8 +221,7 @@ class Localizer:
         else:
             imu_t = np.asarray(imu_t, dtype=np.float64).reshape(-1)
             samples = np.asarray(imu, dtype=np.float64).reshape(len(imu_t), 6)
-            prev = imu_t[0] if self._imu_t_prev is None else self._imu_t_prev
-            weights = np.minimum(np.diff(imu_t, prepend=prev), self.max_imu_gap)
+            weights = imu_sample_weights(imu_t, self._imu_t_prev, self.max_imu_gap)
             mask = np.ones(len(imu_t), dtype=bool)
             self._imu_t_prev = float(imu_t[-1])
         return {

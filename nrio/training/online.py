@@ -16,39 +16,15 @@ from nrio.models.fusion import STATIC_INPUTS, RangingOdometry
 from nrio.training.prepare import first_valid_uls, prepare_sequence
 
 
-@torch.no_grad()
 def run_online(
     model: RangingOdometry, prep: dict[str, torch.Tensor]
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Estimate every step of one prepared sequence; returns poses [T, 7] and valid [T]."""
-    was_training, threads = model.training, torch.get_num_threads()
-    # Batch-1 steps are latency-bound: extra threads only add synchronisation (measured 40x
-    # slower scatter_add with 2 threads on a busy 2-core machine).
-    torch.set_num_threads(1)
-    model.eval()
-    model.check_inputs(prep, "the sequence")
-    k0 = first_valid_uls(prep)
-    # The start: the first ULS pose (IR variants: levelled with the accelerometer, at rest).
-    f_b = None
-    if model.uses_imu:
-        f_b = model.mean_specific_force(prep["imu"][k0][None], prep["imu_mask"][k0][None])
-    state = model.initial_state(prep["uls_pos_w"][k0][None], prep["uls_R_w"][k0][None], f_b=f_b)
-    static = {k: prep[k][None] for k in STATIC_INPUTS}
-    T = len(prep["ranges"])
-    ps, Rs = torch.empty(T, 3), torch.empty(T, 3, 3)
-    for k in range(T):
-        x = dict(static)
-        for key in model.step_inputs:
-            x[key] = prep[key][k][None]
-        state, _ = model.step(state, x)
-        ps[k], Rs[k] = state["p"][0], state["R"][0]
-    model.train(was_training)
-    torch.set_num_threads(threads)
-    poses = pr_to_poses(ps.double(), Rs.double()).numpy()
-    valid = prep["mask"].flatten(1).any(-1).numpy()
-    if not np.isfinite(poses).all():
-        raise FloatingPointError(f"{model.name}: non-finite pose in an online pass")
-    return poses, valid
+    """Estimate every step of one prepared sequence; returns poses [T, 7] and valid [T].
+
+    Batch-1 steps are latency-bound: the pass runs on one thread (extra threads only add
+    synchronisation; measured 40x slower scatter_add with 2 threads on a busy 2-core machine).
+    """
+    return run_online_many(model, [prep])[0]
 
 
 @torch.no_grad()
@@ -75,7 +51,7 @@ def run_online_many(
     keys = [k for k in model.step_inputs]
     items = []
     for i, p in enumerate(preps):
-        model.check_inputs(p, f"sequence {i}")
+        model.check_inputs(p, "the sequence" if len(preps) == 1 else f"sequence {i}")
         item = {k: _pad_steps(p[k], T, k) for k in keys}
         item.update({k: p[k] for k in STATIC_INPUTS})
         items.append(item)

@@ -96,8 +96,7 @@ def imu_per_step(
     keep &= (step > 0) | (imu_t > t[0] - dt_step[0])
     idx = np.nonzero(keep)[0]
     step = step[idx]
-    w = np.diff(imu_t, prepend=imu_t[:1])  # the stream's first sample: no interval known
-    w = np.minimum(w[idx], max_gap)
+    w = imu_sample_weights(imu_t, None, max_gap)[idx]
     counts = np.bincount(step, minlength=T)
     S = max(int(counts.max()) if len(counts) else 0, 1)
     first = np.cumsum(counts) - counts  # index (in idx) of each step's first sample
@@ -113,6 +112,13 @@ def imu_per_step(
         "imu_dt": torch.from_numpy(weights),
         "imu_mask": torch.from_numpy(mask),
     }
+
+
+def imu_sample_weights(imu_t: np.ndarray, prev_t: float | None, max_gap: float = 0.1) -> np.ndarray:
+    """Integration weight of each IMU sample: the time since the previous sample (``prev_t``
+    for the first one; 0 when the stream starts here), capped at ``max_gap`` seconds."""
+    prev = imu_t[:1] if prev_t is None else [prev_t]
+    return np.minimum(np.diff(imu_t, prepend=prev), max_gap)
 
 
 def gt_velocity(seq: Sequence) -> np.ndarray:

@@ -98,29 +98,11 @@ def test_trainer_keeps_the_last_two_checkpoints(tmp_path):
     assert not [p for p in d.iterdir() if p.name.endswith(".tmp")]
 
 
-def test_enospc_during_save_keeps_the_previous_checkpoint(tmp_path, monkeypatch):
+def test_enospc_during_save_keeps_the_previous_checkpoint(tmp_path, full_disk):
     _fit(tmp_path, epochs=1)
     last = tmp_path / "checkpoints" / "last.ckpt"
     before = last.read_bytes()
-    real_fdopen = os.fdopen
-
-    class _FullDisk:
-        def __init__(self, f):
-            self.f = f
-
-        def __enter__(self):
-            return self
-
-        def __exit__(self, *exc):
-            self.f.close()
-
-        def write(self, data):
-            self.f.write(data[: len(data) // 2])  # half of it fits, then the disk is full
-            raise OSError(errno.ENOSPC, "No space left on device")
-
-    monkeypatch.setattr(
-        checkpoint_io.os, "fdopen", lambda fd, mode: _FullDisk(real_fdopen(fd, mode))
-    )
+    full_disk(checkpoint_io)
     with pytest.raises(OSError) as e:
         AtomicCheckpointIO().save_checkpoint({"state_dict": {}, "epoch": 9}, last)
     assert e.value.errno == errno.ENOSPC

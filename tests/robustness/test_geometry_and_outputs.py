@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import errno
 import json
-import os
 
 import numpy as np
 import pytest
@@ -124,27 +123,11 @@ def test_write_json_refuses_non_finite(tmp_path):
     assert not (tmp_path / "m.json").exists()
 
 
-def test_write_tum_enospc_keeps_the_previous_file(tmp_path, monkeypatch):
+def test_write_tum_enospc_keeps_the_previous_file(tmp_path, full_disk):
     seq = make_sequence(T=5)
     p = write_tum(tmp_path / "x.tum", seq.t, seq.gt)
     before = p.read_bytes()
-    real_fdopen = os.fdopen
-
-    class _Full:
-        def __init__(self, f):
-            self.f = f
-
-        def __enter__(self):
-            return self
-
-        def __exit__(self, *exc):
-            self.f.close()
-
-        def write(self, s):
-            self.f.write(s[:10])
-            raise OSError(errno.ENOSPC, "No space left on device")
-
-    monkeypatch.setattr(tum.os, "fdopen", lambda fd, mode: _Full(real_fdopen(fd, mode)))
+    full_disk(tum)
     with pytest.raises(OSError) as e:
         write_tum(p, seq.t, seq.gt + 1)
     assert e.value.errno == errno.ENOSPC and p.read_bytes() == before
