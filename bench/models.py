@@ -109,6 +109,7 @@ def time_localizer(
             seq.tags_b,
             planar=seq.meta.planar,
             height=seq.meta.height,
+            body_side=seq.meta.body_side,
             uls=uls,
             first_step_dt=dt0,
             **kw,

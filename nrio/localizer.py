@@ -26,10 +26,17 @@ import roma
 import torch
 from hydra.utils import instantiate
 
-from nrio.geometry.nominal import NominalFrameTracker, principal_axes
+from nrio.data.sequence import Meta
+from nrio.geometry.nominal import FLAT, NominalFrameTracker, anchor_plane
 from nrio.geometry.rotations import pr_to_poses
 from nrio.lsq.frame import FrameSolver, _matrix_to_quat, _quat_to_matrix
-from nrio.lsq.uls import STATUS_OK, solve_poses
+from nrio.lsq.uls import (
+    MIRROR_THRESHOLD,
+    MIRROR_TOL,
+    STATUS_OK,
+    resolve_mirror,
+    solve_poses,
+)
 from nrio.models.fusion import RangingOdometry
 from nrio.training.prepare import imu_sample_weights
 
@@ -66,6 +73,8 @@ class Localizer:
         model: the trained model.
         anchors_w: [A, 3] anchor positions in W; tags_b: [M, 3] tag lever arms in B.
         planar, height: planar operation at a known body height (as `Meta`).
+        body_side: ``"below"`` / ``"above"`` the anchors' plane (as `Meta`): ULS's ``side``
+            unless ``uls`` gives one.
         uls: keyword arguments of the ULS prior (`solve_poses`; the training run's
             ``prior_uls``).
         first_step_dt: seconds assumed for the first step (default: 1 / the IMU span of it).
@@ -82,6 +91,7 @@ class Localizer:
         planar: bool = False,
         height: float | None = None,
         uls: dict | None = None,
+        body_side: str | None = None,
         first_step_dt: float | None = None,
         max_imu_gap: float = 0.1,
         uls_solver: str = "frame",
@@ -91,6 +101,8 @@ class Localizer:
         self.tags_b = np.asarray(tags_b, dtype=np.float64)
         self.planar, self.height = bool(planar), height
         self.uls = dict(uls or {})
+        if self.uls.get("side") is None:
+            self.uls["side"] = Meta(body_side=body_side).side
         self.first_step_dt, self.max_imu_gap = first_step_dt, max_imu_gap
         self.dtype = next(model.parameters()).dtype
         f = self.dtype
@@ -234,11 +246,15 @@ class Localizer:
 
 # ------------------------------------------------------------------------ one-frame ULS
 class _FrameULS:
-    """`solve_poses` on one frame in numpy: its linear initialisation, then `FrameSolver`."""
+    """`solve_poses` on one frame in numpy: its linear initialisation, then `FrameSolver`, and
+    for coplanar anchors the same mirror-image test (`resolve_mirror`)."""
 
     def __init__(self, anchors_w, tags_b, planar: bool, height, uls: dict):
         kw = dict(uls)
-        self.side = float(kw.pop("side", -1.0))
+        side = kw.pop("side", None)
+        self.side = None if side is None else float(side)
+        self.mirror_threshold = float(kw.pop("mirror_threshold", MIRROR_THRESHOLD))
+        self.mirror_tol = float(kw.pop("mirror_tol", MIRROR_TOL))
         for k in ("dtype", "moments"):  # numerics of the batched solver only
             kw.pop(k, None)
         if kw.pop("init", None) is not None:
@@ -250,14 +266,47 @@ class _FrameULS:
         self.solver = FrameSolver(anchors_w, tags_b, planar=planar, height=height, **kw)
         self.anchors, self.tags = anchors_w, tags_b
         self.planar, self.height = planar, height
-        self.axes = principal_axes(anchors_w)
+        center, axes, spread, flat = anchor_plane(anchors_w)
+        self.axes = (center, axes, spread)
+        self.mirrored = flat and not planar
 
     def solve(self, ranges: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, bool]:
+        first = -1.0 if self.side is None else self.side
+        pose, status = self._solve_from(ranges, mask, first)
+        if not self.mirrored:
+            return pose, status == STATUS_OK
+        pose_m, status_m = self._solve_from(ranges, mask, -first)
+        d = np.where(mask, ranges, 0.0)
+        q, q_m = self._tags_w(pose), self._tags_w(pose_m)
+        center, normal = self.axes[0], self.axes[1][:, 2]
+        take, ambiguous = resolve_mirror(
+            self._ssr(q, d, mask),
+            self._ssr(q_m, d, mask),
+            int(mask.sum()) - self.solver.dof,
+            float(np.linalg.norm(q - q_m, axis=-1).max()),
+            float((pose[:3] - center) @ normal),
+            float((pose_m[:3] - center) @ normal),
+            self.side,
+            self.mirror_threshold,
+            self.mirror_tol,
+        )
+        if take:
+            pose, status = pose_m, status_m
+        return pose, status == STATUS_OK and not ambiguous
+
+    def _solve_from(self, ranges, mask, side: float):
         init = linear_init(
-            ranges, mask, self.anchors, self.tags, self.planar, self.height, self.side, self.axes
+            ranges, mask, self.anchors, self.tags, self.planar, self.height, side, self.axes
         )
         pose, status, _, _ = self.solver.solve(ranges, mask, init)
-        return pose, status == STATUS_OK
+        return pose, status
+
+    def _tags_w(self, pose: np.ndarray) -> np.ndarray:
+        return self.tags @ _quat_to_matrix(pose[3:7]).T + pose[:3]
+
+    def _ssr(self, q: np.ndarray, d: np.ndarray, mask: np.ndarray) -> float:
+        r = np.linalg.norm(q[:, None] - self.anchors[None], axis=-1) - d
+        return float((r * r)[mask].sum())
 
 
 def _linear_tags(ranges, mask, anchors, tags_z=None):
@@ -304,9 +353,9 @@ def linear_init(ranges, mask, anchors, tags_b, planar, height, side=-1.0, axes=N
         if w.sum() == 0:
             xy = centroid[:2]
         return np.array([xy[0], xy[1], height, 0.0, 0.0, np.sin(yaw / 2), np.cos(yaw / 2)])
-    center, R_f, spread = principal_axes(anchors) if axes is None else axes
+    center, R_f, spread = anchor_plane(anchors)[:3] if axes is None else axes
     a_f = (anchors - center) @ R_f
-    if spread[2] >= 0.1 * spread[1]:
+    if spread[2] >= FLAT * spread[1]:
         q_f, usable, _ = _linear_tags(ranges, mask, a_f)
     else:
         q_f, usable, s2 = _linear_tags(ranges, mask, a_f, tags_z=np.zeros(len(tags_b)))

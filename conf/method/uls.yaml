@@ -6,4 +6,5 @@ robust: null         # null | huber | cauchy
 robust_scale: 0.1    # in the residual's units (m^2 for squared, m for range)
 max_dop: 100.0       # frames with a larger dilution of precision are flagged degenerate
 max_residual: 1.0    # m; frames whose RMS range residual is larger are flagged inconsistent
+side: null           # coplanar anchors: -1 body below / +1 above their plane; null: the data's body_side
 dtype: float64

@@ -4,6 +4,10 @@
 # flies. Train sequences lose 30 % of the anchors at random; val/test sequences have 10 s windows
 # with 50 % of the anchors missing, each with a moment where only one or two anchors remain.
 name: tunnel
+# The anchors are about coplanar, so ranges alone fit a pose and its mirror image through their
+# plane: estimators get the installation's prior that the drone flies below them (meta.yaml).
+# The flights rise up to 0.8 m above the anchors (altitude below), where the prior is wrong.
+body_side: below
 
 geometry:
   kind: tunnel

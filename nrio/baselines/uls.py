@@ -14,8 +14,9 @@ from nrio.lsq.uls import solve_sequence
 class ULS:
     """Per-frame least squares from the ranges of each step (no temporal model).
 
-    Frames the solver flags (too few ranges, degenerate geometry) are marked invalid and carry
-    the last valid pose forward.
+    Frames the solver flags (too few ranges, degenerate geometry, mirror-ambiguous) are marked
+    invalid and carry the last valid pose forward. ``side`` (-1 / +1, coplanar anchors only)
+    overrides the sequences' ``body_side``.
     """
 
     needs_training = False
@@ -28,6 +29,7 @@ class ULS:
         robust_scale: float = 0.1,
         max_dop: float = 100.0,
         max_residual: float = 1.0,
+        side: float | None = None,
         dtype: str = "float64",
     ):
         self.name = name
@@ -37,6 +39,7 @@ class ULS:
             robust_scale=robust_scale,
             max_dop=max_dop,
             max_residual=max_residual,
+            side=side,
             dtype=getattr(torch, dtype),
         )
 

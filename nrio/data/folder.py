@@ -241,7 +241,10 @@ def _read_meta(seq_dir: Path) -> Meta:
         raise DataFormatError(path, f"key 'planar' must be true or false, got {d['planar']!r}")
     if d.get("planar") and not isinstance(d.get("height"), (int, float)):
         raise DataFormatError(path, "key 'height' (a number, metres) is required when planar")
-    return Meta.from_dict(d)
+    try:
+        return Meta.from_dict(d)
+    except ValueError as e:
+        raise DataFormatError(path, str(e)) from None
 
 
 def _parse_sequence(
@@ -295,7 +298,7 @@ def _parse_sequence(
         report.gt_samples = len(gt_t)
     meta = _read_meta(seq_dir)
     seq = Sequence(name, anchor_ids, anchors, tag_ids, tags, t, ranges, mask, meta=meta, **kw)
-    report.check_anchors(anchors, planar=meta.planar)
+    report.check_anchors(anchors, planar=meta.planar, body_side=meta.body_side)
     return seq, report
 
 

@@ -14,6 +14,8 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
+from nrio.geometry.nominal import anchor_plane
+
 log = logging.getLogger("nrio.data")
 
 IMU_GAP_FACTOR = 3.0  # an IMU interval longer than this many median intervals is a gap
@@ -102,7 +104,9 @@ class DataReport:
                     f"[{steps_t[0]!r}, {steps_t[-1]!r}] s"
                 )
 
-    def check_anchors(self, anchors_w: np.ndarray, planar: bool = False) -> None:
+    def check_anchors(
+        self, anchors_w: np.ndarray, planar: bool = False, body_side: str | None = None
+    ) -> None:
         """Warn about anchor layouts that leave the pose unobservable (ULS flags such frames)."""
         A = len(anchors_w)
         if A == 0:
@@ -111,16 +115,18 @@ class DataReport:
         scale = max(float(s[0]), 1e-12)
         rank = int((s > 1e-3 * scale).sum()) if s[0] > 1e-9 else 0
         need = 2 if planar else 3
-        if A < need + 1 or rank < need:
+        if A < need + 1 or rank < (need if planar else 2):
             what = {0: "coincident", 1: "colinear", 2: "coplanar"}.get(rank, "")
             self.warnings.append(
-                f"{A} anchor(s){', ' + what if what else ''}: "
-                + (
-                    "z is unobservable without the planar prior or the side option of ULS"
-                    if rank == 2 and not planar
-                    else "the pose is unobservable from these anchors alone"
-                )
-                + " (ULS flags such frames degenerate; the models carry their prior)"
+                f"{A} anchor(s){', ' + what if what else ''}: the pose is unobservable from "
+                "these anchors alone (ULS flags such frames degenerate; the models carry their "
+                "prior)"
+            )
+        elif not planar and body_side is None and anchor_plane(anchors_w)[3]:
+            self.warnings.append(
+                f"{A} anchors, coplanar: the ranges fit a pose and its mirror image through "
+                "their plane; ULS flags such frames mirror_ambiguous unless meta.yaml says "
+                "body_side: below|above (or ULS's side option is set)"
             )
 
     # ------------------------------------------------------------------ output

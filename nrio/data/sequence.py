@@ -15,6 +15,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+BODY_SIDES = {None: None, "below": -1.0, "above": 1.0}
+
 
 @dataclass
 class Meta:
@@ -23,17 +25,34 @@ class Meta:
     Attributes:
         planar: the body moves in a horizontal plane at a known height (x, y, yaw only).
         height: z of the body origin in W when ``planar`` (metres).
+        body_side: ``"below"`` or ``"above"`` the anchors' plane: the installation's prior for
+            coplanar anchors, whose ranges fit a pose and its mirror image through their plane
+            equally (`nrio.lsq.uls.solve_poses`, option ``side``); None when not known.
         extra: any other keys of meta.yaml, kept verbatim (e.g. simulator labels).
     """
 
     planar: bool = False
     height: float | None = None
+    body_side: str | None = None
     extra: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        if self.body_side not in BODY_SIDES:
+            raise ValueError(
+                f"key 'body_side' must be 'below' or 'above' (or absent), not {self.body_side!r}"
+            )
+
+    @property
+    def side(self) -> float | None:
+        """``body_side`` as ULS's ``side``: -1 below, +1 above, None unknown."""
+        return BODY_SIDES[self.body_side]
 
     def to_dict(self) -> dict:
         out = {"planar": bool(self.planar)}
         if self.height is not None:
             out["height"] = float(self.height)
+        if self.body_side is not None:
+            out["body_side"] = self.body_side
         out.update(self.extra)
         return out
 
@@ -42,7 +61,13 @@ class Meta:
         d = dict(d or {})
         planar = bool(d.pop("planar", False))
         height = d.pop("height", None)
-        return cls(planar=planar, height=None if height is None else float(height), extra=d)
+        side = d.pop("body_side", None)
+        return cls(
+            planar=planar,
+            height=None if height is None else float(height),
+            body_side=side,
+            extra=d,
+        )
 
 
 @dataclass

@@ -76,6 +76,17 @@ def principal_axes(
     return points.mean(0), R, spreads
 
 
+FLAT = 0.1  # anchors are coplanar when their spread along the normal is below FLAT x the second
+
+
+def anchor_plane(anchors_w: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, bool]:
+    """The anchors' principal frame (centre [3], axes [3,3], spreads [3]) and whether they are
+    coplanar: spread along the normal (third axis, pointing up) below `FLAT` x the second
+    spread, e.g. anchors at about one height along a tunnel's walls, or any three anchors."""
+    center, R, spread = principal_axes(anchors_w)
+    return center, R, spread, bool(spread[2] < FLAT * spread[1])
+
+
 class NominalFrameTracker:
     """The nominal frame step by step (streaming): ``update(in_range)`` -> (center, R).
 

@@ -14,28 +14,40 @@ optionally under a robust loss (``huber`` or ``cauchy`` with scale ``robust_scal
 iteratively reweighted least squares).
 
 Frames that cannot be solved are flagged in `LSResult.status`, never returned silently wrong.
+
+Coplanar anchors (6-DoF): the ranges cannot tell a pose from its mirror image through the
+anchors' plane. Every frame is then solved twice, from the linear initialisation on either side,
+and `resolve_mirror` keeps the one that explains the ranges clearly better; when neither does,
+the frame is flagged ``mirror_ambiguous``, unless a ``side`` prior (the body moves below / above
+the anchors) picks one.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
 import roma
 import torch
 from torch import Tensor
 
-from nrio.geometry.nominal import principal_axes
+from nrio.geometry.nominal import anchor_plane
 
 STATUS_OK = 0
 STATUS_TOO_FEW = 1  # fewer valid ranges than unknowns
 STATUS_DEGENERATE = 2  # geometry leaves the pose unobservable (dilution of precision too high)
 STATUS_INCONSISTENT = 3  # the solution does not explain its ranges (diverged or outliers)
+STATUS_AMBIGUOUS = 4  # coplanar anchors: the pose and its mirror image explain the ranges equally
 STATUS_NAMES = {
     STATUS_OK: "ok",
     STATUS_TOO_FEW: "too_few_ranges",
     STATUS_DEGENERATE: "degenerate",
     STATUS_INCONSISTENT: "inconsistent",
+    STATUS_AMBIGUOUS: "mirror_ambiguous",
 }
+MIRROR_SIGMA_FLOOR = 0.01  # m: the smallest range noise the mirror test assumes
+MIRROR_THRESHOLD = 10.83  # cost gap (in residual variances) of a clear winner: chi2(1) at 0.999
+MIRROR_TOL = 0.05  # m: mirror solutions whose tags lie closer than this are one solution
 RESIDUALS = ("squared", "range")
 ROBUST = (None, "huber", "cauchy")
 
@@ -85,6 +97,10 @@ class _Pose6:
 
     def __init__(self, p: Tensor, R: Tensor):
         self.p, self.R = p, R
+        self.dtype = p.dtype
+
+    def __len__(self) -> int:
+        return len(self.p)
 
     def tags_soa(self, tags_b: Tensor) -> tuple[Tensor, Tensor]:
         """Tag positions q [3,T,M] in W and their Jacobian dq/dx [3,6,T,M], components first."""
@@ -124,6 +140,10 @@ class _PosePlanar:
 
     def __init__(self, xyyaw: Tensor, height: float):
         self.x, self.height = xyyaw, height
+        self.dtype = xyyaw.dtype
+
+    def __len__(self) -> int:
+        return len(self.x)
 
     def tags_soa(self, tags_b: Tensor) -> tuple[Tensor, Tensor]:
         """Tag positions q [3,T,M] in W and their Jacobian dq/dx [3,3,T,M], components first."""
@@ -366,16 +386,44 @@ def _linear_tag_positions(ranges, mask, anchors, tags_z=None):
     return torch.where(usable[..., None], q, torch.zeros_like(q)), usable, sol[..., -1]
 
 
-def _linear_tag_positions_3d(ranges, mask, anchors, side, flat=0.1):
+def resolve_mirror(
+    ssr_a, ssr_b, n_free, tag_gap, h_a, h_b, side: float | None, threshold: float, tol: float
+):
+    """Choose between a frame's solution ``a`` and its mirror-start solution ``b`` (numpy).
+
+    Args:
+        ssr_a, ssr_b: [T] sums of squared range residuals (m^2) of the two solutions.
+        n_free: [T] ranges minus unknowns (degrees of freedom of the residual).
+        tag_gap: [T] largest distance between the two solutions' tag positions (m).
+        h_a, h_b: [T] the bodies' heights above the anchors' plane (along its upward normal).
+        side: None, or -1 / +1: the side of the plane the body is known to be on.
+        threshold: the cost gap, in units of the residual variance (the best fit's, at least
+            `MIRROR_SIGMA_FLOOR` squared), above which one solution is clearly better.
+        tol: solutions whose tags are closer than this (m) are one solution, not two.
+
+    Returns:
+        take_b [T] (use ``b``), ambiguous [T] (two distinct solutions fit and ``side`` is None).
+    """
+    var = np.maximum(np.minimum(ssr_a, ssr_b) / np.maximum(n_free, 1), MIRROR_SIGMA_FLOOR**2)
+    gap = (ssr_b - ssr_a) / var
+    distinct = tag_gap >= tol
+    tie = distinct & (np.abs(gap) <= threshold)
+    take_b = distinct & (gap < -threshold)
+    if side is None:
+        return take_b, tie
+    return take_b | (tie & (side * h_b > side * h_a)), np.zeros_like(tie)
+
+
+def _linear_tag_positions_3d(ranges, mask, anchors, side):
     """Per-tag 3-D multilateration in the anchors' principal frame.
 
-    When the anchors are nearly coplanar (spread along the normal below ``flat`` times the
-    second spread, e.g. anchors at about one height along a tunnel's walls) the
-    out-of-plane coordinate is recovered from |q|^2 with the sign given by ``side``.
+    When the anchors are coplanar (`anchor_plane`) the out-of-plane coordinate is recovered
+    from |q|^2 with the sign given by ``side``.
     """
-    center, R, spread = (torch.from_numpy(v).to(anchors) for v in principal_axes(anchors.numpy()))
+    center, R, spread, flat = anchor_plane(anchors.numpy())
+    center, R = torch.from_numpy(center).to(anchors), torch.from_numpy(R).to(anchors)
     a_f = (anchors - center) @ R  # anchors in the principal frame
-    if spread[2] >= flat * spread[1]:
+    if not flat:
         q_f, usable, _ = _linear_tag_positions(ranges, mask, a_f)
     else:
         zeros = torch.zeros(ranges.shape[1], dtype=ranges.dtype)
@@ -455,7 +503,9 @@ def solve_poses(
     step_tol: float = 1e-5,
     max_dop: float = 100.0,
     max_residual: float = 1.0,
-    side: float = -1.0,
+    side: float | None = None,
+    mirror_threshold: float = MIRROR_THRESHOLD,
+    mirror_tol: float = MIRROR_TOL,
     dtype: torch.dtype = torch.float64,
     moments: bool = True,
 ) -> LSResult:
@@ -477,31 +527,82 @@ def solve_poses(
         max_dop: frames whose dilution of precision exceeds this are flagged degenerate.
         max_residual: frames whose RMS range residual ||q - a|| - d (m) at the solution exceeds
             this are flagged inconsistent (a diverged solve or gross outliers).
-        side: for coplanar anchors (6-DoF), the side of their plane on which the linear
-            initialisation puts the tags: -1 below (the normal points up in W), +1 above.
-            Ranges alone cannot tell the two mirror solutions apart.
+        side: for coplanar anchors (6-DoF), a prior on the side of their plane the body is on:
+            -1 below (the plane's normal points up in W), +1 above, None unknown. Each frame is
+            solved from both sides; when the ranges fit both mirror images equally well (see
+            `resolve_mirror`) ``side`` picks one, and without it the frame is flagged
+            ``mirror_ambiguous``.
+        mirror_threshold: the cost gap (in units of the residual variance) that makes one
+            mirror image clearly better: 10.83 is chi-square(1) at 0.999.
+        mirror_tol: mirror solutions whose tags lie closer than this (m) are one solution.
         moments: for the squared residual without robust loss, iterate on per-tag anchor
             moments (exact, several times faster); False evaluates anchor by anchor.
         dtype: compute precision; float32 is about twice as fast and still sub-millimetre
             on ranges of tens of metres.
     """
     check_options(residual, robust, planar, height)
+    if side not in (None, -1, 1, -1.0, 1.0):
+        raise ValueError(f"side must be null, -1 or +1, not {side!r}")
     ranges, anchors, tags_b = (x.to(dtype) for x in (ranges, anchors_w, tags_b))
     mask = mask.bool() & torch.isfinite(ranges) & (ranges > 0)
     ranges = torch.where(mask, ranges, torch.zeros_like(ranges))
     if init is not None:
         init = init.to(dtype)
-    T = ranges.shape[0]
-    state = _initial_state(ranges, mask, anchors, tags_b, planar, height, init, side)
-    P = state.dof
     w_mask = mask.to(dtype)
     n_ranges = mask.flatten(1).sum(-1)
 
-    if residual == "squared" and robust is None and moments:
-        problem = _MomentProblem(anchors, ranges, w_mask, tags_b, state.tags_soa(tags_b)[0])
-    else:
-        problem = _DirectProblem(anchors, ranges, w_mask, tags_b, residual, robust, robust_scale)
+    def problem_at(state):
+        if residual == "squared" and robust is None and moments:
+            return _MomentProblem(anchors, ranges, w_mask, tags_b, state.tags_soa(tags_b)[0])
+        return _DirectProblem(anchors, ranges, w_mask, tags_b, residual, robust, robust_scale)
 
+    def solve_from(state):
+        return _levenberg_marquardt(problem_at(state), state, max_iters, tol, step_tol)
+
+    first_side = -1.0 if side is None else float(side)
+    state = _initial_state(ranges, mask, anchors, tags_b, planar, height, init, first_side)
+    P = state.dof
+    state, cost_out, it = solve_from(state)
+    ssr = _range_ssr(state, tags_b, anchors, ranges, w_mask)
+    ambiguous = torch.zeros(len(ssr), dtype=torch.bool)
+    center, axes, _, flat = anchor_plane(anchors.numpy())
+    if flat and not planar:
+        mirror = _initial_state(ranges, mask, anchors, tags_b, planar, height, None, -first_side)
+        mirror, cost_m, it_m = solve_from(mirror)
+        ssr_m = _range_ssr(mirror, tags_b, anchors, ranges, w_mask)
+        normal = torch.from_numpy(axes[:, 2]).to(dtype)
+        c = torch.from_numpy(center).to(dtype)
+        gap = (state.tags_soa(tags_b)[0] - mirror.tags_soa(tags_b)[0]).norm(dim=0).amax(-1)
+        take, amb = resolve_mirror(
+            ssr.numpy(),
+            ssr_m.numpy(),
+            (n_ranges - P).numpy(),
+            gap.numpy(),
+            ((state.p - c) @ normal).numpy(),
+            ((mirror.p - c) @ normal).numpy(),
+            side,
+            mirror_threshold,
+            mirror_tol,
+        )
+        take, ambiguous = torch.from_numpy(take), torch.from_numpy(amb)
+        idx = take.nonzero()[:, 0]
+        state.put(idx, mirror.take(idx))
+        cost_out[idx], ssr[idx] = cost_m[idx], ssr_m[idx]
+        it = max(it, it_m)
+    dop = _dop(state, tags_b, anchors, w_mask)
+    status = torch.full((len(ssr),), STATUS_OK, dtype=torch.int8)
+    status[ambiguous] = STATUS_AMBIGUOUS
+    rms = (ssr / n_ranges.clamp_min(1)).sqrt()
+    status[~(rms <= max_residual)] = STATUS_INCONSISTENT
+    status[~(dop <= max_dop)] = STATUS_DEGENERATE
+    status[n_ranges < P] = STATUS_TOO_FEW
+    return LSResult(state.poses(), status, n_ranges, cost_out, dop, it)
+
+
+def _levenberg_marquardt(problem, state, max_iters: int, tol: float, step_tol: float):
+    """Batched LM from ``state``: (solved state, final cost [T], iterations run)."""
+    T, P = len(state), state.dof
+    dtype = state.dtype
     cost_out = torch.zeros(T, dtype=dtype)
     # The active set shrinks as frames converge, so late iterations touch only a few frames.
     idx = torch.arange(T)
@@ -539,14 +640,13 @@ def solve_poses(
                 break
             idx, st, problem = idx[keep], st.take(keep), problem.take(keep)
             cost, lam, nu = cost[keep], lam[keep], nu[keep]
-    dop = _dop(state, tags_b, anchors, w_mask)
-    status = torch.full((T,), STATUS_OK, dtype=torch.int8)
+    return state, cost_out, it
+
+
+def _range_ssr(state, tags_b: Tensor, anchors: Tensor, ranges: Tensor, w_mask: Tensor) -> Tensor:
+    """[T] sum over valid ranges of the squared range residual ||q - a|| - d (m^2)."""
     r, _ = _residuals(state.tags_soa(tags_b)[0], anchors, ranges, "range", with_jacobian=False)
-    rms = ((r * r * w_mask).flatten(1).sum(-1) / n_ranges.clamp_min(1)).sqrt()
-    status[~(rms <= max_residual)] = STATUS_INCONSISTENT
-    status[~(dop <= max_dop)] = STATUS_DEGENERATE
-    status[n_ranges < P] = STATUS_TOO_FEW
-    return LSResult(state.poses(), status, n_ranges, cost_out, dop, it)
+    return (r * r * w_mask).flatten(1).sum(-1)
 
 
 def _dop(state, tags_b: Tensor, anchors: Tensor, w_mask: Tensor) -> Tensor:
@@ -566,13 +666,16 @@ def _dop(state, tags_b: Tensor, anchors: Tensor, w_mask: Tensor) -> Tensor:
 
 
 def solve_sequence(seq, ranges=None, **kw) -> LSResult:
-    """`solve_poses` on every step of a `Sequence` (numpy in), with its planar metadata.
+    """`solve_poses` on every step of a `Sequence` (numpy in), with its metadata: planar and
+    height, and ``body_side`` as ``side`` unless ``kw`` gives one.
 
     Args:
         seq: the sequence.
         ranges: optional [T, M, A] ranges to use instead of ``seq.ranges`` (e.g. bias-corrected).
         **kw: any other `solve_poses` argument.
     """
+    if kw.get("side") is None:
+        kw["side"] = seq.meta.side
     return solve_poses(
         torch.from_numpy(seq.ranges if ranges is None else ranges),
         torch.from_numpy(seq.mask),

@@ -186,6 +186,7 @@ class Simulator:
         meta = Meta(
             planar=sc.planar,
             height=sc.height,
+            body_side=sc.body_side,
             extra={
                 "sim": {
                     "scene": sc.name,

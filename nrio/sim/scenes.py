@@ -224,6 +224,7 @@ class Scene:
         tags_b: [M, 3] lever arms in B.
         blockers: surfaces that block the line of sight.
         planar, height: the body moves at a constant height (trolley).
+        body_side: ``below`` / ``above`` the anchors' plane, or None (`Meta.body_side`).
         trajectory: the ``trajectory`` config block (see `Scene.make_motion`).
         centreline: the tunnel's centreline (tunnel scenes only).
         walls: polylines [K, 2] for plots; obstacles: (footprint [4, 2], height) for plots.
@@ -239,6 +240,7 @@ class Scene:
     planar: bool
     height: float | None
     trajectory: dict
+    body_side: str | None = None
     centreline: Centreline | None = None
     walls: list[np.ndarray] = field(default_factory=list)
     obstacles: list[tuple[np.ndarray, float]] = field(default_factory=list)
@@ -378,6 +380,7 @@ def build_scene(cfg: dict, rng: np.random.Generator) -> Scene:
         planar=planar,
         height=float(traj["height"]) if planar else None,
         trajectory=traj,
+        body_side=cfg.get("body_side"),
         centreline=centreline,
         walls=walls,
         obstacles=obstacles,

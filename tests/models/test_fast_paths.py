@@ -10,7 +10,7 @@ import torch
 from nrio.data.synthetic import make_sequence
 from nrio.graphs.builder import build_graphs
 from nrio.localizer import _FrameULS, linear_init
-from nrio.lsq.uls import solve_poses
+from nrio.lsq.uls import solve_poses, solve_sequence
 from nrio.models.uwb_gat import UWBGraphNet
 
 
@@ -123,6 +123,23 @@ def test_frame_uls_equals_solve_poses(planar, uls):
             ref = res.poses[k].numpy()
             np.testing.assert_allclose(pose[:3], ref[:3], atol=1e-5)
             assert abs(abs(pose[3:] @ ref[3:]) - 1) < 1e-8
+
+
+@pytest.mark.parametrize("side", [None, -1, 1])
+@pytest.mark.parametrize("height", [3.0, 1.1, -1.0])
+def test_frame_uls_resolves_mirror_images_as_solve_poses(side, height):
+    """Coplanar anchors: the one-frame path makes the batched solver's mirror decisions."""
+    anchors = np.array([[-3, -3, 1.0], [3, -3, 1.1], [3, 3, 1.0], [-3, 3, 0.9], [0, 4, 1.0]])
+    seq = make_sequence(T=40, anchors=anchors, height=height, noise=0.02, seed=4)
+    uls = {"residual": "squared", "side": side}
+    res = solve_sequence(seq, **uls)
+    frame = _FrameULS(seq.anchors_w, seq.tags_b, False, None, uls)
+    assert frame.mirrored
+    for k in range(len(seq.t)):
+        pose, ok = frame.solve(np.where(seq.mask[k], seq.ranges[k], 0.0), seq.mask[k])
+        assert ok == bool(res.valid[k]), k
+        if ok:
+            np.testing.assert_allclose(pose[:3], res.poses[k, :3].numpy(), atol=1e-5)
 
 
 @pytest.mark.parametrize("planar", [True, False])

@@ -16,6 +16,7 @@ from nrio.data.folder import read_sequence, read_sequence_report, read_split, wr
 from nrio.data.importers import planar_cuhksz as pc
 from nrio.data.sequence import Sequence
 from nrio.data.synthetic import make_sequence
+from nrio.lsq.uls import solve_sequence
 
 
 @pytest.fixture
@@ -285,11 +286,36 @@ def test_degenerate_anchor_layouts_are_reported(tmp_path):
     _, r = read_sequence_report(
         write_sequence(make_sequence(T=3, anchors=flat), tmp_path / "b"), cache=False
     )
-    assert any("coplanar" in w and "z is unobservable" in w for w in r.warnings)
+    assert any("coplanar" in w and "mirror image" in w for w in r.warnings)
+    seq = make_sequence(T=3, anchors=flat)
+    seq.meta.body_side = "below"
+    _, r = read_sequence_report(write_sequence(seq, tmp_path / "d"), cache=False)
+    assert not r.warnings  # the installation's prior resolves the mirror images
     _, r = read_sequence_report(
         write_sequence(make_sequence(T=3, anchors=flat, planar=True), tmp_path / "c"), cache=False
     )
     assert not r.warnings  # coplanar anchors are fine for planar sequences
+
+
+@pytest.mark.parametrize("value", ["sideways", 1, True])
+def test_bad_body_side_in_meta_names_file_and_key(tmp_path, value):
+    d = write_sequence(make_sequence(T=3), tmp_path / "s")
+    (d / "meta.yaml").write_text(f"planar: false\nbody_side: {value}\n")
+    e = _error(d)
+    assert e.path.endswith("meta.yaml") and "'body_side'" in str(e)
+
+
+def test_body_side_reaches_uls_through_the_sequence(tmp_path):
+    """meta.yaml's body_side is ULS's side prior for the sequence (and round-trips)."""
+    flat = np.array([[-3, -3, 1.0], [3, -3, 1.0], [3, 3, 1.0], [-3, 3, 1.0]])
+    seq = make_sequence(T=6, anchors=flat, height=-1.0)
+    seq.meta.body_side = "below"
+    back = read_sequence(write_sequence(seq, tmp_path / "s"), cache=False)
+    assert back.meta.body_side == "below" and back.meta.side == -1.0
+    assert solve_sequence(back).valid.all()
+    back.meta.body_side = None
+    assert not solve_sequence(back).valid.any()  # mirror_ambiguous without the prior
+    assert solve_sequence(back, side=-1).valid.all()  # the option is the same prior
 
 
 # ------------------------------------------------------------- in-memory sequences

@@ -14,10 +14,12 @@ from nrio.data.synthetic import ANCHORS_BOX, make_sequence
 from nrio.evaluation import tum
 from nrio.evaluation.runner import evaluate_method, write_json
 from nrio.evaluation.tum import read_tum, write_tum
-from nrio.lsq.uls import STATUS_OK, solve_sequence
+from nrio.geometry.nominal import anchor_plane
+from nrio.lsq.uls import STATUS_AMBIGUOUS, STATUS_OK, solve_sequence
 
 COLINEAR = np.array([[x, 0.0, 1.0] for x in (-3.0, -1.0, 1.0, 3.0)])
 COPLANAR = np.array([[-3, -3, 1.0], [3, -3, 1.0], [3, 3, 1.0], [-3, 3, 1.0]])
+TAGS_3D = np.array([[0.3, 0.0, 0.0], [-0.2, 0.3, 0.1], [-0.2, -0.3, 0.0], [0.0, 0.0, 0.4]])
 
 FLAGGED = {  # name: (anchors, planar): every frame must be flagged, none OK
     "one anchor, 6-DoF": (ANCHORS_BOX[:1], False),
@@ -30,7 +32,7 @@ SOLVED = {  # name: (anchors, planar, height, solve options): OK and accurate
     "two anchors, planar": (ANCHORS_BOX[:2], True, 1.0, {}),
     "colinear anchors, planar": (COLINEAR, True, 1.0, {}),
     "coplanar anchors, planar": (COPLANAR, True, 1.0, {}),
-    "coplanar anchors, 6-DoF, tags below (side=-1)": (COPLANAR, False, -1.0, {}),
+    "coplanar anchors, 6-DoF, tags below (side=-1)": (COPLANAR, False, -1.0, {"side": -1}),
     "coplanar anchors, 6-DoF, tags above (side=+1)": (COPLANAR, False, 3.0, {"side": 1.0}),
 }
 
@@ -70,23 +72,54 @@ def test_tag_far_outside_the_hull_reports_its_dop(offset, planar):
     assert (_err(res, seq)[ok] <= bound[ok]).all()
 
 
-KNOWN_LIMITS = {
-    # The frame solves to a wrong pose with status OK; ULS would need a second LM start on the
-    # mirrored side of the anchors' plane and an ambiguity check (nrio/lsq/uls.py).
-    "three anchors, 6-DoF (always coplanar)": (ANCHORS_BOX[:3], False, 1.0, {}),
-    "coplanar anchors, 6-DoF, tags in their plane": (COPLANAR, False, 1.0, {}),
-    "coplanar anchors, 6-DoF, tags above, default side": (COPLANAR, False, 3.0, {}),
+MIRRORED = {  # coplanar anchors, 6-DoF, no side prior: (anchors, body height, tags)
+    "three anchors (always coplanar)": (ANCHORS_BOX[:3], 1.0, None),
+    "coplanar anchors, tags above": (COPLANAR, 3.0, None),
+    "coplanar anchors, tags below": (COPLANAR, -1.0, None),
+    "coplanar anchors, four non-coplanar tags": (COPLANAR, 3.0, TAGS_3D),
 }
 
 
-@pytest.mark.xfail(strict=True, reason="known ULS limitation: mirror ambiguity not flagged")
-@pytest.mark.parametrize("name", list(KNOWN_LIMITS))
-def test_coplanar_ambiguity_is_flagged_or_solved(name):
-    anchors, planar, height, kw = KNOWN_LIMITS[name]
-    seq = make_sequence(T=8, planar=planar, anchors=anchors, height=height, noise=0.0)
-    res = solve_sequence(seq, residual="range", **kw)
+@pytest.mark.parametrize("name", list(MIRRORED))
+@pytest.mark.parametrize("noise", [0.0, 0.02])
+def test_coplanar_mirror_images_are_flagged_ambiguous(name, noise):
+    """Ranges to coplanar anchors fit a pose and its mirror image through their plane: without
+    a side prior ULS flags the frame instead of picking one (when the tags themselves are not
+    coplanar the mirror image is no rigid motion, and the frame is solved). A frame left OK is
+    within what its dilution of precision says."""
+    anchors, height, tags = MIRRORED[name]
+    seq = make_sequence(T=8, anchors=anchors, height=height, noise=noise, tags=tags)
+    res = solve_sequence(seq, residual="range")
+    ok = (res.status == STATUS_OK).numpy()
+    assert (_err(res, seq)[ok] < 0.05 + 5 * noise * res.dop.numpy()[ok]).all()
+    if tags is None:
+        assert (res.status[~res.valid] == STATUS_AMBIGUOUS).all() and ok.mean() <= 0.25
+    else:
+        assert ok.all()
+    for side in (-1, 1):  # a side prior picks the mirror image on that side
+        res = solve_sequence(seq, residual="range", side=side)
+        wanted = (height - COPLANAR[0, 2]) * side > 0 if anchors is COPLANAR else None
+        if wanted or tags is not None:
+            assert res.valid.all() and _err(res, seq).max() < 0.05 + 5 * noise
+
+
+def test_tags_in_the_coplanar_anchors_plane_are_solved_or_flagged():
+    """In the anchors' plane both mirror images coincide: frames are solved or flagged."""
+    seq = make_sequence(T=8, anchors=COPLANAR, height=1.0, noise=0.0)
+    res = solve_sequence(seq, residual="range")
     ok = (res.status == STATUS_OK).numpy()
     assert (_err(res, seq)[ok] < 0.05).all()
+
+
+def test_mirror_test_prefers_the_better_fit_of_slightly_non_coplanar_anchors():
+    """Anchors 0.5 m apart in height are coplanar by ULS's test (spread along the normal
+    0.25 m < 0.1 x 3 m) but their ranges tell the mirror images apart: a wrong side prior
+    loses to the ranges."""
+    anchors = COPLANAR + np.array([[0, 0, 0.0], [0, 0, 0.5], [0, 0, 0.0], [0, 0, 0.5]])
+    assert anchor_plane(anchors)[3]
+    seq = make_sequence(T=8, anchors=anchors, height=3.0, noise=0.001)
+    res = solve_sequence(seq, residual="range", side=-1)  # the prior is wrong; ranges win
+    assert res.valid.all() and _err(res, seq).max() < 0.05
 
 
 # ---------------------------------------------------------------------------- outputs
