@@ -37,6 +37,7 @@ module:                  # nrio.training.module.NRIOModule
   tbptt: null            # truncated BPTT length in steps (null: whole window)
 augment:
   anchor_dropout: {p: 0.1, p_measurement: 0.02}
+  anchor_outage: null    # multi-second loss of part of the anchors (on in experiment=tunnel)
   range_noise: {sigma: 0.01}
   imu_bias: {accel_sigma: 0.05, gyro_sigma: 0.002}   # per-window IMU bias (IR variants only)
 evaluate:

@@ -67,6 +67,12 @@ CHECKS: dict[str, dict[str, tuple]] = {
         "tbptt": _POSITIVE,
     },
     "augment.anchor_dropout": {"p": _PROB, "p_measurement": _PROB},
+    "augment.anchor_outage": {
+        "p": _PROB,
+        "fraction": _PROB,
+        "p_few": _PROB,
+        "few_fraction": _PROB,
+    },
     "augment.range_noise": {"sigma": _NONNEG},
     "augment.imu_bias": {"accel_sigma": _NONNEG, "gyro_sigma": _NONNEG},
 }

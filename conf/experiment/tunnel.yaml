@@ -19,6 +19,10 @@ module:
   init_yaw_sigma_deg: 10.0
   init_tilt_sigma_deg: 2.0   # roll/pitch errors (an accelerometer levelling in motion)
   init_uls_prob: 0.3
+augment:
+  # Anchors fail for seconds at a time in a tunnel (power, network): a third of the training
+  # windows lose half of their anchors for 2-5 s, half of those down to one or two for 0.5-1.5 s.
+  anchor_outage: {p: 0.3, steps: [20, 50], fraction: 0.5, p_few: 0.5, few_steps: [5, 15]}
 model:
   length_scale: 10.0         # metres: the anchors in range span ~40 m around the drone
   prior_residual: true

@@ -26,6 +26,62 @@ class AnchorDropout:
         return batch
 
 
+class AnchorOutage:
+    """Switch anchors off for a stretch of a window, as a power or network failure does.
+
+    With probability ``p`` a window gets one outage of ``steps`` (min, max) consecutive steps
+    during which each anchor is off with probability ``fraction``; with probability ``p_few``
+    the outage holds a shorter stretch of ``few_steps`` in which each anchor is off with
+    probability ``few_fraction`` (one or two anchors of the nine in range left). Random
+    per-window dropout (`AnchorDropout`) never shows a network what a multi-second loss of
+    half the anchors looks like, nor its end.
+    """
+
+    def __init__(
+        self,
+        p: float = 0.3,
+        steps: tuple[int, int] = (20, 50),
+        fraction: float = 0.5,
+        p_few: float = 0.5,
+        few_steps: tuple[int, int] = (5, 15),
+        few_fraction: float = 0.85,
+    ):
+        for name, (lo, hi) in (("steps", steps), ("few_steps", few_steps)):
+            if not 1 <= lo <= hi:
+                raise ValueError(f"anchor_outage.{name} must be [min, max] with 1 <= min <= max")
+        self.p, self.steps, self.fraction = p, tuple(steps), fraction
+        self.p_few, self.few_steps, self.few_fraction = p_few, tuple(few_steps), few_fraction
+
+    @staticmethod
+    def _stretch(B, K, lo, hi, within, g):
+        """[B, K] True on one random stretch of lo..hi steps inside ``within`` [B, 2]."""
+        length = torch.randint(lo, hi + 1, (B,), generator=g)
+        length = torch.minimum(length, within[:, 1] - within[:, 0])
+        room = (within[:, 1] - within[:, 0] - length).clamp_min(0)
+        start = within[:, 0] + (torch.rand(B, generator=g) * (room + 1)).long().clamp_max(room)
+        k = torch.arange(K)[None]
+        return (k >= start[:, None]) & (k < (start + length)[:, None]), start, length
+
+    def __call__(
+        self, batch: dict[str, Tensor], g: torch.Generator | None = None
+    ) -> dict[str, Tensor]:
+        mask = batch["mask"]  # [B,K,M,A]
+        B, K, M, A = mask.shape
+        whole = torch.stack([torch.zeros(B, dtype=torch.long), torch.full((B,), K)], -1)
+        on, start, length = self._stretch(B, K, *self.steps, whole, g)
+        on &= (torch.rand(B, generator=g) < self.p)[:, None]
+        off = on[:, :, None] & (torch.rand(B, 1, A, generator=g) < self.fraction)  # [B,K,A]
+        few, _, _ = self._stretch(
+            B, K, *self.few_steps, torch.stack([start, start + length], -1), g
+        )
+        few &= on & (torch.rand(B, generator=g) < self.p_few)[:, None]
+        off |= few[:, :, None] & (torch.rand(B, 1, A, generator=g) < self.few_fraction)
+        batch = dict(batch)
+        batch["mask"] = mask & ~off[:, :, None, :]
+        batch["ranges"] = batch["ranges"] * batch["mask"]
+        return batch
+
+
 class RangeNoise:
     """Add Gaussian noise of ``sigma`` metres to every valid range."""
 
@@ -64,4 +120,9 @@ class ImuBias:
 
 
 # config key under ``augment`` -> augmentation (applied in this order)
-AUGMENTATIONS = {"anchor_dropout": AnchorDropout, "range_noise": RangeNoise, "imu_bias": ImuBias}
+AUGMENTATIONS = {
+    "anchor_dropout": AnchorDropout,
+    "anchor_outage": AnchorOutage,
+    "range_noise": RangeNoise,
+    "imu_bias": ImuBias,
+}
