@@ -275,10 +275,18 @@ class _FrameULS:
         pose, status = self._solve_from(ranges, mask, first)
         if not self.mirrored:
             return pose, status == STATUS_OK
-        pose_m, status_m = self._solve_from(ranges, mask, -first)
-        d = np.where(mask, ranges, 0.0)
-        q, q_m = self._tags_w(pose), self._tags_w(pose_m)
         center, normal = self.axes[0], self.axes[1][:, 2]
+        q = self._tags_w(pose)
+        reflected = q - 2 * ((q - center) @ normal)[:, None] * normal
+        if len(self.tags) >= 3:
+            R, p = rigid_fit(self.tags, reflected)
+            start = np.concatenate([p, _matrix_to_quat(R)])
+        else:
+            p = pose[:3] - 2 * ((pose[:3] - center) @ normal) * normal
+            start = np.concatenate([p, pose[3:]])
+        pose_m, status_m, _, _ = self.solver.solve(ranges, mask, start)
+        d = np.where(mask, ranges, 0.0)
+        q_m = self._tags_w(pose_m)
         take, ambiguous = resolve_mirror(
             self._ssr(q, d, mask),
             self._ssr(q_m, d, mask),
@@ -335,6 +343,17 @@ def _linear_tags(ranges, mask, anchors, tags_z=None):
     return np.where(usable[:, None], q, 0.0), usable, sol[:, -1]
 
 
+def rigid_fit(tags_b: np.ndarray, q: np.ndarray, w: np.ndarray | None = None):
+    """Weighted Kabsch: the rotation [3,3] and position [3] with q ~ R tags_b + p."""
+    w = np.ones(len(q)) if w is None else w
+    wn = w / w.sum()
+    mt, mq = wn @ tags_b, wn @ q
+    U, _, Vt = np.linalg.svd(((q - mq) * wn[:, None]).T @ (tags_b - mt))
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt)) or 1.0])
+    R = U @ D @ Vt
+    return R, mq - R @ mt
+
+
 def linear_init(ranges, mask, anchors, tags_b, planar, height, side=-1.0, axes=None):
     """The initial pose [7] of `solve_poses` (`nrio.lsq.uls._initial_state`) for one frame."""
     centroid = anchors.mean(0)
@@ -365,13 +384,8 @@ def linear_init(ranges, mask, anchors, tags_b, planar, height, side=-1.0, axes=N
     w = usable.astype(np.float64)
     n = w.sum()
     R = np.eye(3)
-    if n >= 3:  # weighted Kabsch: q ~ R tags + p
-        wn = w / n
-        mt, mq = wn @ tags_b, wn @ q
-        U, _, Vt = np.linalg.svd(((q - mq) * wn[:, None]).T @ (tags_b - mt))
-        D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt)) or 1.0])
-        R = U @ D @ Vt
-        p = mq - R @ mt
+    if n >= 3:
+        R, p = rigid_fit(tags_b, q, w)
     elif n > 0:  # rotation unknown: identity, the body on the tags
         p = (w @ q) / n - R @ (w @ tags_b) / n
     else:

@@ -33,11 +33,22 @@ def _skew(v: np.ndarray) -> np.ndarray:
 
 
 def _rotvec_to_matrix(w: np.ndarray) -> np.ndarray:
-    th = math.sqrt(float(w @ w))
-    K = _skew(w)
-    if th < 1e-8:
-        return np.eye(3) + K + 0.5 * K @ K
-    return np.eye(3) + (math.sin(th) / th) * K + ((1 - math.cos(th)) / th**2) * (K @ K)
+    """Rodrigues' formula, R = I + a [w]x + b [w]x^2, written out on Python floats (one small
+    numpy array instead of a dozen 3x3 operations: this runs once per LM iteration)."""
+    x, y, z = float(w[0]), float(w[1]), float(w[2])
+    th2 = x * x + y * y + z * z
+    if th2 < 1e-16:
+        a, b = 1.0 - th2 / 6.0, 0.5 - th2 / 24.0
+    else:
+        th = math.sqrt(th2)
+        a, b = math.sin(th) / th, (1.0 - math.cos(th)) / th2
+    return np.array(
+        [
+            [1.0 - b * (y * y + z * z), b * x * y - a * z, b * x * z + a * y],
+            [b * x * y + a * z, 1.0 - b * (x * x + z * z), b * y * z - a * x],
+            [b * x * z - a * y, b * y * z + a * x, 1.0 - b * (x * x + y * y)],
+        ]
+    )
 
 
 def _quat_to_matrix(q: np.ndarray) -> np.ndarray:
@@ -201,13 +212,15 @@ class FrameSolver:
             return self.to_pose(st), STATUS_TOO_FEW, n, math.inf
         d = np.where(mask, ranges, 0.0)
         wm = mask.reshape(-1).astype(float)
-        cost = self._cost(st, d, wm)
+        # Residuals and Jacobian are evaluated once per candidate and kept when it is
+        # accepted: the same iterates as `solve_poses`, one evaluation per iteration.
+        r, J = self._residuals(st, d, jac=True)
+        w_r, rho = self._robust(r)
+        cost = float(rho @ wm)
         lam, nu = 1e-3, 2.0
         diag_idx = np.arange(self.dof)
         for _ in range(self.max_iters):
-            r, J = self._residuals(st, d, jac=True)
-            w = self._robust(r)[0]
-            w = wm if w is None else w * wm
+            w = wm if w_r is None else w_r * wm
             Jw = J * w[:, None]
             H, g = Jw.T @ J, Jw.T @ r
             A = H.copy()
@@ -217,14 +230,16 @@ class FrameSolver:
             except np.linalg.LinAlgError:
                 break
             cand = self._step(st, dx)
-            cost2 = self._cost(cand, d, wm)
+            r2, J2 = self._residuals(cand, d, jac=True)
+            w_r2, rho2 = self._robust(r2)
+            cost2 = float(rho2 @ wm)
             better = math.isfinite(cost2) and cost2 < cost
             rel = (cost - cost2) / max(cost, 1e-30)
             predicted = -(2 * float(g @ dx) + float(dx @ H @ dx))
-            rho = (cost - cost2) / max(predicted, 1e-300)
+            gain = (cost - cost2) / max(predicted, 1e-300)
             if better:
-                st, cost = cand, cost2
-                lam = lam * max(1 - (2 * rho - 1) ** 3, 1 / 3)
+                st, cost, r, J, w_r = cand, cost2, r2, J2, w_r2
+                lam = lam * max(1 - (2 * gain - 1) ** 3, 1 / 3)
                 nu = 2.0
             else:
                 lam, nu = lam * nu, nu * 2

@@ -567,11 +567,10 @@ def solve_poses(
     ambiguous = torch.zeros(len(ssr), dtype=torch.bool)
     center, axes, _, flat = anchor_plane(anchors.numpy())
     if flat and not planar:
-        mirror = _initial_state(ranges, mask, anchors, tags_b, planar, height, None, -first_side)
-        mirror, cost_m, it_m = solve_from(mirror)
-        ssr_m = _range_ssr(mirror, tags_b, anchors, ranges, w_mask)
         normal = torch.from_numpy(axes[:, 2]).to(dtype)
         c = torch.from_numpy(center).to(dtype)
+        mirror, cost_m, it_m = solve_from(_mirror_image(state, tags_b, c, normal))
+        ssr_m = _range_ssr(mirror, tags_b, anchors, ranges, w_mask)
         gap = (state.tags_soa(tags_b)[0] - mirror.tags_soa(tags_b)[0]).norm(dim=0).amax(-1)
         take, amb = resolve_mirror(
             ssr.numpy(),
@@ -641,6 +640,19 @@ def _levenberg_marquardt(problem, state, max_iters: int, tol: float, step_tol: f
             idx, st, problem = idx[keep], st.take(keep), problem.take(keep)
             cost, lam, nu = cost[keep], lam[keep], nu[keep]
     return state, cost_out, it
+
+
+def _mirror_image(state: _Pose6, tags_b: Tensor, center: Tensor, normal: Tensor) -> _Pose6:
+    """The rigid pose closest to ``state``'s tags reflected through the plane (center, normal):
+    the start of the mirror solve (exact when the tags are coplanar in B)."""
+    q = state.tags_soa(tags_b)[0]  # [3,T,M]
+    n = normal[:, None, None]
+    q_m = (q - 2 * ((q - center[:, None, None]) * n).sum(0) * n).permute(1, 2, 0)  # [T,M,3]
+    p = state.p - 2 * ((state.p - center) @ normal)[:, None] * normal
+    if len(tags_b) < 3:  # no rotation to fit: reflect the position, keep the rotation
+        return _Pose6(p, state.R.clone())
+    R, p = roma.rigid_points_registration(tags_b.expand(len(q_m), -1, -1), q_m)
+    return _Pose6(p, R)
 
 
 def _range_ssr(state, tags_b: Tensor, anchors: Tensor, ranges: Tensor, w_mask: Tensor) -> Tensor:
