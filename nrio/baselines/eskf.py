@@ -48,6 +48,7 @@ from nrio.baselines.uls import ULS
 from nrio.data.sequence import Sequence
 from nrio.data.trajectory import Trajectory
 from nrio.geometry.poses import tag_positions_w
+from nrio.lsq.frame import rotvec_to_matrix
 
 log = logging.getLogger("nrio.eskf")
 
@@ -68,24 +69,6 @@ _LEVI9 = np.ascontiguousarray(_LEVI.reshape(3, 9).T)  # cross(a, b) = (a b^T).ra
 def _cross_rows(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Row-wise cross products of [n, 3] arrays (faster than np.cross on small arrays)."""
     return (a[:, :, None] * b[:, None, :]).reshape(-1, 9) @ _LEVI9
-
-
-def _exp_so3(x: np.ndarray) -> np.ndarray:
-    """Rodrigues' formula for one rotation vector (scalar arithmetic: small-array numpy is slow)."""
-    x0, x1, x2 = x.tolist()
-    t2 = x0 * x0 + x1 * x1 + x2 * x2
-    if t2 < 1e-8:
-        a, b = 1.0 - t2 / 6.0, 0.5 - t2 / 24.0
-    else:
-        t = math.sqrt(t2)
-        a, b = math.sin(t) / t, (1.0 - math.cos(t)) / t2
-    return np.array(
-        [
-            [1.0 - b * (x1 * x1 + x2 * x2), b * x0 * x1 - a * x2, b * x0 * x2 + a * x1],
-            [b * x0 * x1 + a * x2, 1.0 - b * (x0 * x0 + x2 * x2), b * x1 * x2 - a * x0],
-            [b * x0 * x2 - a * x1, b * x1 * x2 + a * x0, 1.0 - b * (x0 * x0 + x1 * x1)],
-        ]
-    )
 
 
 def _rotate_rows(phi: np.ndarray, v: np.ndarray) -> np.ndarray:
@@ -251,7 +234,7 @@ class ErrorStateKF:
         dv = R0 @ dv  # in W
         self.v += dv + T * self.g
         R0 = self.R
-        self.R = R0 @ _exp_so3(phi)
+        self.R = R0 @ rotvec_to_matrix(phi)
         # Covariance: the exact transition exp(A T) (A is nilpotent, A^4 = 0) of the error
         # dynamics with the interval's mean specific force a and attitude Rb:
         # d(dv)/dt = -[a]x dth - Rb dba, d(dth)/dt = -Rb dbg, d(dp)/dt = dv.
@@ -375,7 +358,7 @@ class ErrorStateKF:
 
     def _inject(self, dx: np.ndarray) -> None:
         self.p += dx[P_]
-        self.R = _exp_so3(dx[TH]) @ self.R
+        self.R = rotvec_to_matrix(dx[TH]) @ self.R
         self.v += dx[V_]
         self.ba += dx[BA]
         self.bg += dx[BG]

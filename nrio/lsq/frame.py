@@ -16,6 +16,7 @@ import numpy as np
 
 from nrio.geometry.poses import quat_to_yaw
 from nrio.lsq.uls import (
+    LM_DAMPING0,
     STATUS_DEGENERATE,
     STATUS_INCONSISTENT,
     STATUS_OK,
@@ -32,12 +33,12 @@ def _skew(v: np.ndarray) -> np.ndarray:
     return out
 
 
-def _rotvec_to_matrix(w: np.ndarray) -> np.ndarray:
+def rotvec_to_matrix(w: np.ndarray) -> np.ndarray:
     """Rodrigues' formula, R = I + a [w]x + b [w]x^2, written out on Python floats (one small
     numpy array instead of a dozen 3x3 operations: this runs once per LM iteration)."""
     x, y, z = float(w[0]), float(w[1]), float(w[2])
     th2 = x * x + y * y + z * z
-    if th2 < 1e-16:
+    if th2 < 1e-8:
         a, b = 1.0 - th2 / 6.0, 0.5 - th2 / 24.0
     else:
         th = math.sqrt(th2)
@@ -133,7 +134,7 @@ class FrameSolver:
     def _step(self, st, dx):
         if self.planar:
             return st + dx
-        return (st[0] + dx[:3], st[1] @ _rotvec_to_matrix(dx[3:]))
+        return (st[0] + dx[:3], st[1] @ rotvec_to_matrix(dx[3:]))
 
     def _tags(self, st, jac: bool = True):
         """Tag positions q [M,3] in W and (if ``jac``) dq/dx [M,3,P]."""
@@ -217,7 +218,7 @@ class FrameSolver:
         r, J = self._residuals(st, d, jac=True)
         w_r, rho = self._robust(r)
         cost = float(rho @ wm)
-        lam, nu = 1e-3, 2.0
+        lam, nu = LM_DAMPING0, 2.0
         diag_idx = np.arange(self.dof)
         for _ in range(self.max_iters):
             w = wm if w_r is None else w_r * wm

@@ -45,6 +45,7 @@ STATUS_NAMES = {
     STATUS_INCONSISTENT: "inconsistent",
     STATUS_AMBIGUOUS: "mirror_ambiguous",
 }
+LM_DAMPING0 = 1e-3  # initial Levenberg-Marquardt damping, relative to diag(J^T J)
 MIRROR_SIGMA_FLOOR = 0.01  # m: the smallest range noise the mirror test assumes
 MIRROR_THRESHOLD = 10.83  # cost gap (in residual variances) of a clear winner: chi2(1) at 0.999
 MIRROR_TOL = 0.05  # m: mirror solutions whose tags lie closer than this are one solution
@@ -607,7 +608,7 @@ def _levenberg_marquardt(problem, state, max_iters: int, tol: float, step_tol: f
     idx = torch.arange(T)
     st = state.take(idx)
     cost = problem.cost(st)
-    lam = torch.full((T,), 1e-3, dtype=dtype)
+    lam = torch.full((T,), LM_DAMPING0, dtype=dtype)
     nu = torch.full((T,), 2.0, dtype=dtype)
     eye = torch.eye(P, dtype=dtype)
     it = 0
