@@ -155,12 +155,15 @@ class FrameSolver:
         J[:, :, 3:] = -R @ self.tags_skew  # d(R exp(w) t)/dw = -R [t]x
         return q, J
 
-    def _residuals(self, st, d, jac: bool, residual: str | None = None):
-        """Residuals r [M*A] (all pairs; the caller weights the unmeasured ones by 0)."""
+    def _residuals(self, st, d, jac: bool, residual: str | None = None, newton_w=None):
+        """Residuals r [M*A] (all pairs; the caller weights the unmeasured ones by 0), their
+        Jacobian [M*A,P] (if ``jac``) and, with ``newton_w`` [M*A] for the squared residual,
+        the Newton terms [P,P] of `nrio.lsq.uls._newton_terms` (else None)."""
         q, Jq = self._tags(st, jac)
         diff = q[:, None, :] - self.anchors[None]  # [M,A,3]
         dist2 = (diff * diff).sum(-1)
-        if (residual or self.residual) == "squared":
+        squared = (residual or self.residual) == "squared"
+        if squared:
             r = dist2 - d * d
             drdq = 2.0 * diff if jac else None
         else:
@@ -168,8 +171,24 @@ class FrameSolver:
             r = dist - d
             drdq = diff / dist[..., None] if jac else None
         if not jac:
-            return r.reshape(-1), None
-        return r.reshape(-1), (drdq @ Jq).reshape(-1, self.dof)  # [M*A,P]
+            return r.reshape(-1), None, None
+        J = (drdq @ Jq).reshape(-1, self.dof)  # [M*A,P]
+        if newton_w is None or not squared:
+            return r.reshape(-1), J, None
+        rw = newton_w.reshape(r.shape) * r
+        s2 = 2 * rw.sum(1)  # [M]: 2 sum_a w r, the curvature of the squared residual in q
+        gq = 2 * (rw[..., None] * diff).sum(1)  # [M,3] sum_a w r dr/dq
+        C = (Jq * s2[:, None, None]).reshape(-1, self.dof).T @ Jq.reshape(-1, self.dof)
+        if self.planar:
+            t = self.tags
+            c, sn = math.cos(st[2]), math.sin(st[2])
+            C[2, 2] -= float(gq[:, 0] @ (c * t[:, 0] - sn * t[:, 1]))
+            C[2, 2] -= float(gq[:, 1] @ (sn * t[:, 0] + c * t[:, 1]))
+        else:
+            u = gq @ st[1]  # R^T gq per tag, in B
+            tu = self.tags.T @ u
+            C[3:, 3:] += 0.5 * (tu + tu.T) - float((u * self.tags).sum()) * np.eye(3)
+        return r.reshape(-1), J, C
 
     def _robust(self, r):
         if self.robust is None:
@@ -184,12 +203,12 @@ class FrameSolver:
         return w, rho
 
     def _cost(self, st, d, wm) -> float:
-        r, _ = self._residuals(st, d, jac=False)
+        r, _, _ = self._residuals(st, d, jac=False)
         return float(self._robust(r)[1] @ wm)
 
     def dop(self, st, wm) -> float:
         """sqrt(tr((J^T J)^-1)) over the position of the range residual (inf if singular)."""
-        _, J = self._residuals(st, self._zeros, jac=True, residual="range")
+        _, J, _ = self._residuals(st, self._zeros, jac=True, residual="range")
         H = (J * wm[:, None]).T @ J
         s = 1.0 / np.sqrt(np.maximum(H.diagonal(), 1e-30))
         Hs = H * s[:, None] * s[None, :] + 1e-12 * np.eye(self.dof)
@@ -215,7 +234,8 @@ class FrameSolver:
         wm = mask.reshape(-1).astype(float)
         # Residuals and Jacobian are evaluated once per candidate and kept when it is
         # accepted: the same iterates as `solve_poses`, one evaluation per iteration.
-        r, J = self._residuals(st, d, jac=True)
+        newton_w = wm if self.robust is None else None  # Newton steps: squared, no robust loss
+        r, J, C = self._residuals(st, d, jac=True, newton_w=newton_w)
         w_r, rho = self._robust(r)
         cost = float(rho @ wm)
         lam, nu = LM_DAMPING0, 2.0
@@ -224,22 +244,31 @@ class FrameSolver:
             w = wm if w_r is None else w_r * wm
             Jw = J * w[:, None]
             H, g = Jw.T @ J, Jw.T @ r
+            damp = lam * np.maximum(H.diagonal(), 1e-12) + 1e-12
+            if C is not None:  # Newton where its damped Hessian is positive definite
+                A = H + C
+                A[diag_idx, diag_idx] += damp
+                try:
+                    np.linalg.cholesky(A)
+                    H = H + C
+                except np.linalg.LinAlgError:
+                    pass
             A = H.copy()
-            A[diag_idx, diag_idx] += lam * np.maximum(H.diagonal(), 1e-12) + 1e-12
+            A[diag_idx, diag_idx] += damp
             try:
                 dx = np.linalg.solve(A, -g)
             except np.linalg.LinAlgError:
                 break
             cand = self._step(st, dx)
-            r2, J2 = self._residuals(cand, d, jac=True)
+            r2, J2, C2 = self._residuals(cand, d, jac=True, newton_w=newton_w)
             w_r2, rho2 = self._robust(r2)
             cost2 = float(rho2 @ wm)
             better = math.isfinite(cost2) and cost2 < cost
             rel = (cost - cost2) / max(cost, 1e-30)
             predicted = -(2 * float(g @ dx) + float(dx @ H @ dx))
-            gain = (cost - cost2) / max(predicted, 1e-300)
+            gain = min((cost - cost2) / max(predicted, 1e-300), 10.0)
             if better:
-                st, cost, r, J, w_r = cand, cost2, r2, J2, w_r2
+                st, cost, r, J, C, w_r = cand, cost2, r2, J2, C2, w_r2
                 lam = lam * max(1 - (2 * gain - 1) ** 3, 1 / 3)
                 nu = 2.0
             else:
@@ -248,7 +277,7 @@ class FrameSolver:
             if np.abs(dx).max() < self.step_tol or (better and rel < self.tol) or lam >= 1e9:
                 break
         dop = self.dop(st, wm)
-        r, _ = self._residuals(st, d, jac=False, residual="range")
+        r, _, _ = self._residuals(st, d, jac=False, residual="range")
         rms = math.sqrt(float((r * r) @ wm) / max(n, 1))
         status = STATUS_OK
         if not rms <= self.max_residual:

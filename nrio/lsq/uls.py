@@ -13,6 +13,11 @@ Residuals (per valid tag-anchor range d, tag position q in W, anchor a):
 optionally under a robust loss (``huber`` or ``cauchy`` with scale ``robust_scale``, applied by
 iteratively reweighted least squares).
 
+Steps: Gauss-Newton damped by Levenberg-Marquardt; for the squared residual without robust loss
+the exact Hessian (`_newton_terms`) wherever its damped form is positive definite: that
+residual is large (m^2) wherever ranges are biased, and Gauss-Newton then converges linearly,
+stopping up to 10 % above the minimum cost on the tunnel flights within its 30 iterations.
+
 Frames that cannot be solved are flagged in `LSResult.status`, never returned silently wrong.
 
 Coplanar anchors (6-DoF): the ranges cannot tell a pose from its mirror image through the
@@ -116,6 +121,21 @@ class _Pose6:
         J[:, 3:] = -(R[:, :, None] * _skew(tags_b).permute(1, 2, 0)[None, :, :, None, :]).sum(1)
         return q, J
 
+    def curvature_soa(self, tags_b: Tensor, gq: Tensor) -> Tensor:
+        """[T,6,6] sum over tags of gq . d2q/dx2, gq [3,T,M] the cost gradient at each tag.
+
+        d2(R exp(w) t)/dw_i dw_j at w = 0 is R (e_j t_i + e_i t_j) / 2 - R t delta_ij, so with
+        u = R^T gq the rotation block is sum_m (t u^T + u t^T) / 2 - (u . t) I.
+        """
+        u = torch.einsum("tki,ktm->tmi", self.R, gq)  # [T,M,3] in B
+        tu = torch.einsum("mi,tmj->tij", tags_b, u)  # [T,3,3]
+        C = u.new_zeros(len(u), 6, 6)
+        ut = torch.einsum("tmi,mi->t", u, tags_b)
+        C[:, 3:, 3:] = 0.5 * (tu + tu.transpose(1, 2)) - ut[:, None, None] * torch.eye(
+            3, dtype=u.dtype
+        )
+        return C
+
     def step(self, dx: Tensor, accept: Tensor) -> _Pose6:
         dR = roma.rotvec_to_rotmat(dx[:, 3:])
         a = accept[:, None]
@@ -160,6 +180,14 @@ class _PosePlanar:
         J[0, 2] = -s * tx - c * ty
         J[1, 2] = c * tx - s * ty
         return torch.stack([qx, qy, qz]), J
+
+    def curvature_soa(self, tags_b: Tensor, gq: Tensor) -> Tensor:
+        """[T,3,3] sum over tags of gq . d2q/dx2: only yaw-yaw, d2q_xy/dyaw2 = -R(yaw) t_xy."""
+        c, s = torch.cos(self.x[:, 2:3]), torch.sin(self.x[:, 2:3])  # [T,1]
+        tx, ty = tags_b[:, 0], tags_b[:, 1]
+        C = self.x.new_zeros(len(self.x), 3, 3)
+        C[:, 2, 2] = -(gq[0] * (c * tx - s * ty) + gq[1] * (s * tx + c * ty)).sum(-1)
+        return C
 
     def step(self, dx: Tensor, accept: Tensor) -> _PosePlanar:
         return _PosePlanar(torch.where(accept[:, None], self.x + dx, self.x), self.height)
@@ -235,6 +263,24 @@ def _assemble_soa(Jq: Tensor, G: Tensor, gq: Tensor) -> tuple[Tensor, Tensor]:
     return H, g
 
 
+def _newton_terms(st, Jq: Tensor, tags_b: Tensor, sum_r: Tensor, gq: Tensor) -> Tensor:
+    """[T,P,P] what Newton adds to J^T W J for the squared residual r = |q - a|^2 - d^2:
+    sum_a w r d2r/dx2 = Jq^T (2 sum_a w r) Jq + gq . d2q/dx2 per tag (``sum_r`` [T,M], ``gq``
+    [3,T,M] = sum_a w r dr/dq). Its residuals are large (metres squared) wherever ranges are
+    biased, and Gauss-Newton alone then converges linearly and stops early (up to 10 % above the
+    minimum cost on the tunnel flights); with these terms the steps are Newton's."""
+    P = Jq.shape[1]
+    s2 = 2 * sum_r
+    C = st.curvature_soa(tags_b, gq)
+    for a in range(P):
+        for b in range(a, P):
+            h = (s2 * (Jq[0, a] * Jq[0, b] + Jq[1, a] * Jq[1, b] + Jq[2, a] * Jq[2, b])).sum(-1)
+            C[:, a, b] += h
+            if b != a:
+                C[:, b, a] += h
+    return C
+
+
 class _DirectProblem:
     """Residuals evaluated anchor by anchor: any residual, any robust loss."""
 
@@ -247,11 +293,18 @@ class _DirectProblem:
         r, _ = _residuals(q, self.anchors, self.d, self.residual, with_jacobian=False)
         return (_robust_weights(r, self.robust, self.scale)[1] * self.wm).flatten(1).sum(-1)
 
-    def normal_equations(self, st) -> tuple[Tensor, Tensor]:
+    def normal_equations(self, st) -> tuple[Tensor, Tensor, Tensor]:
+        """J^T W J, J^T W r and, for the squared residual without robust loss, the Newton
+        terms (`_newton_terms`; None otherwise)."""
         q, Jq = st.tags_soa(self.tags_b)
         r, dr_dq = _residuals(q, self.anchors, self.d, self.residual)
         w = _robust_weights(r, self.robust, self.scale)[0] * self.wm
-        return _assemble_soa(Jq, *_tag_blocks(dr_dq, r, w))
+        G, gq = _tag_blocks(dr_dq, r, w)
+        H, g = _assemble_soa(Jq, G, gq)
+        C = None
+        if self.residual == "squared" and self.robust is None:
+            C = _newton_terms(st, Jq, self.tags_b, (w * r).sum(-1), gq)
+        return H, g, C
 
     def take(self, keep: Tensor) -> _DirectProblem:
         return _DirectProblem(
@@ -311,7 +364,8 @@ class _MomentProblem:
         c = self.S0 * s * s + 4 * qS2q + self.K2 - 4 * s * S1q + 2 * s * self.K0 - 4 * K1q
         return c.sum(-1)
 
-    def normal_equations(self, st) -> tuple[Tensor, Tensor]:
+    def normal_equations(self, st) -> tuple[Tensor, Tensor, Tensor]:
+        """As `_DirectProblem.normal_equations` (always with the Newton terms)."""
         q, Jq = self._local(st)
         S0, S1, S2 = self.S0, self.S1, self.S2
         s = q[0] * q[0] + q[1] * q[1] + q[2] * q[2]  # [T,M]
@@ -326,7 +380,8 @@ class _MomentProblem:
             for j in range(i, 3):
                 G[i, j] = 4 * (S0 * q[i] * q[j] - q[i] * S1[j] - S1[i] * q[j] + S2[i, j])
                 G[j, i] = G[i, j]
-        return _assemble_soa(Jq, G, gq)
+        H, g = _assemble_soa(Jq, G, gq)
+        return H, g, _newton_terms(st, Jq, self.tags_b, sum_r, gq)
 
     def take(self, keep: Tensor) -> _MomentProblem:
         new = object.__new__(_MomentProblem)
@@ -613,16 +668,21 @@ def _levenberg_marquardt(problem, state, max_iters: int, tol: float, step_tol: f
     eye = torch.eye(P, dtype=dtype)
     it = 0
     for it in range(1, max_iters + 1):
-        H, g = problem.normal_equations(st)
-        diag = H.diagonal(dim1=-2, dim2=-1).clamp_min(1e-12)
-        dx = torch.linalg.solve(H + lam[:, None, None] * torch.diag_embed(diag) + 1e-12 * eye, -g)
+        H, g, C = problem.normal_equations(st)
+        damp = lam[:, None, None] * torch.diag_embed(H.diagonal(dim1=-2, dim2=-1).clamp_min(1e-12))
+        damp = damp + 1e-12 * eye
+        if C is not None:
+            # Newton where its damped Hessian is positive definite, Gauss-Newton elsewhere.
+            _, info = torch.linalg.cholesky_ex(H + C + damp)
+            H = torch.where((info == 0)[:, None, None], H + C, H)
+        dx = torch.linalg.solve(H + damp, -g)
         cand = st.step(dx, torch.ones(len(idx), dtype=torch.bool))
         cost2 = problem.cost(cand)
         better = torch.isfinite(cost2) & (cost2 < cost)
         rel = (cost - cost2) / cost.clamp_min(1e-30)
         # Nielsen's damping update from the gain ratio (actual / predicted cost decrease).
         predicted = -(2 * (g * dx).sum(-1) + (dx * (H @ dx[..., None])[..., 0]).sum(-1))
-        rho = (cost - cost2) / predicted.clamp_min(1e-300)
+        rho = ((cost - cost2) / predicted.clamp_min(1e-300)).clamp_max(10.0)
         st = st.step(dx, better)
         cost = torch.where(better, cost2, cost)
         shrink = torch.clamp(1 - (2 * rho - 1) ** 3, min=1 / 3)

@@ -6,6 +6,7 @@ import dataclasses
 
 import numpy as np
 import pytest
+import roma
 import torch
 from scipy.spatial.transform import Rotation
 
@@ -249,3 +250,62 @@ def test_ranges_no_pose_explains_are_flagged_inconsistent():
     )
     assert solver.solve(seq.ranges[2], seq.mask[2], seq.gt[2])[1] == STATUS_INCONSISTENT
     assert solver.solve(seq.ranges[1], seq.mask[1], seq.gt[1])[1] == STATUS_OK
+
+
+@pytest.mark.parametrize("planar", [False, True])
+@pytest.mark.parametrize("moments", [True, False])
+def test_newton_terms_complete_the_hessian_of_the_squared_cost(planar, moments):
+    """J^T W J + the Newton terms equal half the finite-difference Hessian of the squared cost
+    in the solver's own (right-perturbation) coordinates, away from the solution where the
+    residuals are large; the one-frame solver adds the same terms."""
+    from nrio.lsq import uls as U
+    from nrio.lsq.frame import FrameSolver
+
+    seq = make_sequence(T=3, planar=planar, noise=0.3, seed=2)
+    d = torch.from_numpy(np.where(seq.mask, seq.ranges, 0.0))
+    w = torch.from_numpy(seq.mask).double()
+    anchors, tags = torch.from_numpy(seq.anchors_w), torch.from_numpy(seq.tags_b)
+    gt = torch.from_numpy(seq.gt)
+    if planar:
+        yaw = 2 * torch.atan2(gt[:, 5], gt[:, 6])
+        st = U._PosePlanar(torch.stack([gt[:, 0] + 0.3, gt[:, 1] - 0.2, yaw + 0.2], -1), 1.0)
+    else:
+        turn = roma.rotvec_to_rotmat(torch.tensor([0.2, -0.1, 0.3], dtype=torch.float64))
+        R = roma.unitquat_to_rotmat(gt[:, 3:]) @ turn
+        st = U._Pose6(gt[:, :3] + torch.tensor([0.3, -0.2, 0.4], dtype=torch.float64), R)
+    if moments:
+        problem = U._MomentProblem(anchors, d, w, tags, st.tags_soa(tags)[0])
+    else:
+        problem = U._DirectProblem(anchors, d, w, tags, "squared", None, 0.1)
+    H, _, C = problem.normal_equations(st)
+    P, h = st.dof, 1e-4
+    E = torch.eye(P, dtype=torch.float64) * h
+    ones = torch.ones(len(d), dtype=torch.bool)
+
+    def f(dx):
+        return problem.cost(st.step(dx.expand(len(d), P), ones))
+
+    fd = torch.zeros(len(d), P, P, dtype=torch.float64)
+    for i in range(P):
+        for j in range(P):
+            fd[:, i, j] = (f(E[i] + E[j]) - f(E[i] - E[j]) - f(-E[i] + E[j]) + f(-E[i] - E[j])) / (
+                4 * h * h
+            )
+    newton = H + C
+    scale = fd.abs().amax((1, 2), keepdim=True)
+    assert ((0.5 * fd - newton).abs() / scale).max() < 1e-4
+    assert ((0.5 * fd - H).abs() / scale).max() > 1e-2  # the terms matter here
+    solver = FrameSolver(
+        seq.anchors_w,
+        seq.tags_b,
+        planar=planar,
+        height=seq.meta.height,
+        residual="squared",
+        robust=None,
+        robust_scale=0.1,
+        max_dop=100.0,
+    )
+    for k in range(len(d)):
+        sk = st.x[k].numpy() if planar else (st.p[k].numpy(), st.R[k].numpy())
+        _, _, Ck = solver._residuals(sk, d[k].numpy(), jac=True, newton_w=w[k].numpy().ravel())
+        np.testing.assert_allclose(Ck, C[k].numpy(), rtol=1e-8, atol=1e-8 * float(scale[k]))
