@@ -4,8 +4,9 @@
 dominates (about 5 ms a call). Online methods that solve one step at a time from the previous
 estimate (ULS-kNN, a streaming localizer) use `FrameSolver`: the same parameterisation (planar
 x, y, yaw at a known height, or position + rotation updated on the right by a rotation vector),
-residuals, robust losses, Nielsen damping, stopping rules and status flags, checked against
-`solve_poses` in tests/baselines/test_knn.py.
+residuals, robust losses, Newton steps for the squared residual, Nielsen damping, stopping rules
+and status flags, checked against `solve_poses` in tests/baselines/test_knn.py and
+tests/models/test_fast_paths.py.
 """
 
 from __future__ import annotations

@@ -21,8 +21,9 @@ stopping up to 10 % above the minimum cost on the tunnel flights within its 30 i
 Frames that cannot be solved are flagged in `LSResult.status`, never returned silently wrong.
 
 Coplanar anchors (6-DoF): the ranges cannot tell a pose from its mirror image through the
-anchors' plane. Every frame is then solved twice, from the linear initialisation on either side,
-and `resolve_mirror` keeps the one that explains the ranges clearly better; when neither does,
+anchors' plane. Every frame is then solved a second time, from its first solution reflected
+through that plane, and `resolve_mirror` keeps the image that explains the ranges clearly
+better; when neither does,
 the frame is flagged ``mirror_ambiguous``, unless a ``side`` prior (the body moves below / above
 the anchors) picks one.
 """
