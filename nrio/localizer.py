@@ -27,7 +27,7 @@ import torch
 from hydra.utils import instantiate
 
 from nrio.data.sequence import Meta
-from nrio.geometry.nominal import FLAT, NominalFrameTracker, anchor_plane
+from nrio.geometry.nominal import NominalFrameTracker, anchor_plane
 from nrio.geometry.rotations import pr_to_poses
 from nrio.lsq.frame import FrameSolver, _matrix_to_quat, _quat_to_matrix
 from nrio.lsq.uls import (
@@ -266,17 +266,16 @@ class _FrameULS:
         self.solver = FrameSolver(anchors_w, tags_b, planar=planar, height=height, **kw)
         self.anchors, self.tags = anchors_w, tags_b
         self.planar, self.height = planar, height
-        center, axes, spread, flat = anchor_plane(anchors_w)
-        self.axes = (center, axes, spread)
-        self.mirrored = flat and not planar
+        self.plane = anchor_plane(anchors_w)  # centre, axes, spreads, coplanar
+        self.mirrored = self.plane[3] and not planar
 
     def solve(self, ranges: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, bool]:
         first = -1.0 if self.side is None else self.side
         pose, status = self._solve_from(ranges, mask, first)
         if not self.mirrored:
             return pose, status == STATUS_OK
-        center, normal = self.axes[0], self.axes[1][:, 2]
-        q = self._tags_w(pose)
+        center, normal = self.plane[0], self.plane[1][:, 2]
+        q = self.solver.tags_w(pose)
         reflected = q - 2 * ((q - center) @ normal)[:, None] * normal
         if len(self.tags) >= 3:
             R, p = rigid_fit(self.tags, reflected)
@@ -285,11 +284,10 @@ class _FrameULS:
             p = pose[:3] - 2 * ((pose[:3] - center) @ normal) * normal
             start = np.concatenate([p, pose[3:]])
         pose_m, status_m, _, _ = self.solver.solve(ranges, mask, start)
-        d = np.where(mask, ranges, 0.0)
-        q_m = self._tags_w(pose_m)
+        q_m = self.solver.tags_w(pose_m)
         take, ambiguous = resolve_mirror(
-            self._ssr(q, d, mask),
-            self._ssr(q_m, d, mask),
+            self.solver.range_ssr(pose, ranges, mask),
+            self.solver.range_ssr(pose_m, ranges, mask),
             int(mask.sum()) - self.solver.dof,
             float(np.linalg.norm(q - q_m, axis=-1).max()),
             float((pose[:3] - center) @ normal),
@@ -304,17 +302,10 @@ class _FrameULS:
 
     def _solve_from(self, ranges, mask, side: float):
         init = linear_init(
-            ranges, mask, self.anchors, self.tags, self.planar, self.height, side, self.axes
+            ranges, mask, self.anchors, self.tags, self.planar, self.height, side, self.plane
         )
         pose, status, _, _ = self.solver.solve(ranges, mask, init)
         return pose, status
-
-    def _tags_w(self, pose: np.ndarray) -> np.ndarray:
-        return self.tags @ _quat_to_matrix(pose[3:7]).T + pose[:3]
-
-    def _ssr(self, q: np.ndarray, d: np.ndarray, mask: np.ndarray) -> float:
-        r = np.linalg.norm(q[:, None] - self.anchors[None], axis=-1) - d
-        return float((r * r)[mask].sum())
 
 
 def _linear_tags(ranges, mask, anchors, tags_z=None):
@@ -354,8 +345,9 @@ def rigid_fit(tags_b: np.ndarray, q: np.ndarray, w: np.ndarray | None = None):
     return R, mq - R @ mt
 
 
-def linear_init(ranges, mask, anchors, tags_b, planar, height, side=-1.0, axes=None):
-    """The initial pose [7] of `solve_poses` (`nrio.lsq.uls._initial_state`) for one frame."""
+def linear_init(ranges, mask, anchors, tags_b, planar, height, side=-1.0, plane=None):
+    """The initial pose [7] of `solve_poses` (`nrio.lsq.uls._initial_state`) for one frame
+    (``plane``: `anchor_plane` of the anchors, computed when not given)."""
     centroid = anchors.mean(0)
     if planar:
         q, usable, _ = _linear_tags(ranges, mask, anchors, tags_b[:, 2] + height)
@@ -372,9 +364,9 @@ def linear_init(ranges, mask, anchors, tags_b, planar, height, side=-1.0, axes=N
         if w.sum() == 0:
             xy = centroid[:2]
         return np.array([xy[0], xy[1], height, 0.0, 0.0, np.sin(yaw / 2), np.cos(yaw / 2)])
-    center, R_f, spread = anchor_plane(anchors)[:3] if axes is None else axes
+    center, R_f, _, flat = anchor_plane(anchors) if plane is None else plane
     a_f = (anchors - center) @ R_f
-    if spread[2] >= FLAT * spread[1]:
+    if not flat:
         q_f, usable, _ = _linear_tags(ranges, mask, a_f)
     else:
         q_f, usable, s2 = _linear_tags(ranges, mask, a_f, tags_z=np.zeros(len(tags_b)))

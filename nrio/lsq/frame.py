@@ -203,9 +203,15 @@ class FrameSolver:
             rho = self.scale**2 * np.log1p(a * a)
         return w, rho
 
-    def _cost(self, st, d, wm) -> float:
-        r, _, _ = self._residuals(st, d, jac=False)
-        return float(self._robust(r)[1] @ wm)
+    def tags_w(self, pose: np.ndarray) -> np.ndarray:
+        """Tag positions [M,3] in W of a pose [7]."""
+        return self._tags(self.to_state(pose), jac=False)[0]
+
+    def range_ssr(self, pose: np.ndarray, ranges: np.ndarray, mask: np.ndarray) -> float:
+        """Sum over the valid ranges of the squared range residual ||q - a|| - d (m^2)."""
+        d = np.where(mask, ranges, 0.0)
+        r, _, _ = self._residuals(self.to_state(pose), d, jac=False, residual="range")
+        return float((r * r) @ mask.reshape(-1))
 
     def dop(self, st, wm) -> float:
         """sqrt(tr((J^T J)^-1)) over the position of the range residual (inf if singular)."""
@@ -245,17 +251,14 @@ class FrameSolver:
             w = wm if w_r is None else w_r * wm
             Jw = J * w[:, None]
             H, g = Jw.T @ J, Jw.T @ r
-            damp = lam * np.maximum(H.diagonal(), 1e-12) + 1e-12
+            A = H.copy()
+            A[diag_idx, diag_idx] += lam * np.maximum(H.diagonal(), 1e-12) + 1e-12
             if C is not None:  # Newton where its damped Hessian is positive definite
-                A = H + C
-                A[diag_idx, diag_idx] += damp
                 try:
-                    np.linalg.cholesky(A)
-                    H = H + C
+                    np.linalg.cholesky(A + C)
+                    A, H = A + C, H + C
                 except np.linalg.LinAlgError:
                     pass
-            A = H.copy()
-            A[diag_idx, diag_idx] += damp
             try:
                 dx = np.linalg.solve(A, -g)
             except np.linalg.LinAlgError:

@@ -670,13 +670,13 @@ def _levenberg_marquardt(problem, state, max_iters: int, tol: float, step_tol: f
     it = 0
     for it in range(1, max_iters + 1):
         H, g, C = problem.normal_equations(st)
-        damp = lam[:, None, None] * torch.diag_embed(H.diagonal(dim1=-2, dim2=-1).clamp_min(1e-12))
-        damp = damp + 1e-12 * eye
+        diag = H.diagonal(dim1=-2, dim2=-1).clamp_min(1e-12)
+        A = H + lam[:, None, None] * torch.diag_embed(diag) + 1e-12 * eye
         if C is not None:
             # Newton where its damped Hessian is positive definite, Gauss-Newton elsewhere.
-            _, info = torch.linalg.cholesky_ex(H + C + damp)
-            H = torch.where((info == 0)[:, None, None], H + C, H)
-        dx = torch.linalg.solve(H + damp, -g)
+            newton = (torch.linalg.cholesky_ex(A + C)[1] == 0)[:, None, None]
+            A, H = torch.where(newton, A + C, A), torch.where(newton, H + C, H)
+        dx = torch.linalg.solve(A, -g)
         cand = st.step(dx, torch.ones(len(idx), dtype=torch.bool))
         cost2 = problem.cost(cand)
         better = torch.isfinite(cost2) & (cost2 < cost)
