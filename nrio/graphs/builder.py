@@ -13,6 +13,8 @@ node; a graph may have no anchor node at all.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
 from torch import Tensor
 from torch_geometric.data import HeteroData
@@ -51,12 +53,23 @@ def build_graphs(
         tag -> body are their source nodes in order; tag -> anchor and body -> tag have one
         edge per target node, in the targets' order).
     """
+    return _hetero(_anchor_features(anchors_n, ranges, anchor_extra), mask, tags_b, tag_valid, body_x)
+
+
+def _anchor_features(anchors_n: Tensor, ranges: Tensor, extra: Tensor | None) -> Tensor:
+    """[B, M, A, 4 (+E)]: every (tag, anchor) pair's anchor node features."""
+    B, M, A = ranges.shape
+    x = torch.cat([anchors_n[:, None].expand(B, M, A, 3), ranges[..., None]], dim=-1)
+    return x if extra is None else torch.cat([x, extra], dim=-1)
+
+
+def _hetero(
+    anchor_x: Tensor, mask: Tensor, tags_b: Tensor, tag_valid: Tensor, body_x: Tensor
+) -> HeteroData:
     B, M, A = mask.shape
     mask = mask & tag_valid[:, :, None]
     b, m, a = mask.nonzero(as_tuple=True)  # one anchor node per valid measurement
-    x_anchor = torch.cat([anchors_n[b, a], ranges[b, m, a, None]], dim=-1)
-    if anchor_extra is not None:
-        x_anchor = torch.cat([x_anchor, anchor_extra[b, m, a]], dim=-1)
+    x_anchor = anchor_x[b, m, a]
     # Tag nodes are numbered item-major among the real tags.
     tag_index = torch.full((B, M), -1, dtype=torch.long, device=mask.device)
     tb, tm = tag_valid.nonzero(as_tuple=True)
@@ -79,6 +92,60 @@ def build_graphs(
     data.num_items = B
     data.single_source = True
     return data
+
+
+@dataclass
+class DenseGraphs:
+    """The graphs of `build_graphs` as padded tensors: a slot for every (item, tag, anchor).
+
+    The same graphs: the anchor node of slot (b, m, a) exists where ``measured`` is True (its
+    features elsewhere are finite filler that no attention reads), tag m of item b where
+    ``tag_valid``. `UWBGraphNet` runs its layers on these with masked softmaxes (no gather,
+    scatter or index bookkeeping: what a batch-1 online step is mostly made of otherwise);
+    `to_hetero` gives the sparse `HeteroData` for the PyG modules.
+
+    Attributes:
+        anchor_x: [B, M, A', F] anchor node features (A' <= A: the anchors no tag of the batch
+            measured are dropped).
+        measured: [B, M, A'] bool.
+        tag_x: [B, M, 3] tag lever arms in B.
+        tag_valid: [B, M] bool.
+        body_x: [B, F_body].
+    """
+
+    anchor_x: Tensor
+    measured: Tensor
+    tag_x: Tensor
+    tag_valid: Tensor
+    body_x: Tensor
+
+    @property
+    def num_items(self) -> int:
+        return self.body_x.shape[0]
+
+    def to_hetero(self) -> HeteroData:
+        return _hetero(self.anchor_x, self.measured, self.tag_x, self.tag_valid, self.body_x)
+
+
+def build_dense_graphs(
+    anchors_n: Tensor,
+    ranges: Tensor,
+    mask: Tensor,
+    tags_b: Tensor,
+    tag_valid: Tensor,
+    body_x: Tensor,
+    anchor_extra: Tensor | None = None,
+) -> DenseGraphs:
+    """`build_graphs` (same arguments) as `DenseGraphs`."""
+    measured = mask & tag_valid[:, :, None]
+    seen = measured.any(1).any(0)  # [A]
+    if not bool(seen.all()):
+        cols = seen.nonzero()[:, 0]
+        anchors_n, ranges, measured = anchors_n[:, cols], ranges[..., cols], measured[..., cols]
+        anchor_extra = None if anchor_extra is None else anchor_extra[:, :, cols]
+    return DenseGraphs(
+        _anchor_features(anchors_n, ranges, anchor_extra), measured, tags_b, tag_valid, body_x
+    )
 
 
 def anchors_per_item(graph: HeteroData) -> Tensor:

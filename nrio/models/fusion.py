@@ -29,7 +29,9 @@ from torch import Tensor, nn
 
 from nrio.geometry.nominal import points_n_to_w, points_w_to_n, rotations_w_to_n
 from nrio.geometry.rotations import level_with_gravity, rotmat_to_6d, yaw_of, yaw_rotmat
-from nrio.graphs.builder import build_graphs
+from nrio.graphs.builder import build_dense_graphs, build_graphs
+
+GRAPH_BUILDERS = {"dense": build_dense_graphs, "sparse": build_graphs}
 
 STEP_INPUTS = ("n_center", "n_rot", "ranges", "mask", "uls_pos_w", "uls_valid", "uls_R_w")
 IMU_INPUTS = ("imu", "imu_dt", "imu_mask", "step_dt")
@@ -69,6 +71,10 @@ class RangingOdometry(nn.Module):
     max_speed, max_accel_bias: physical bounds (m/s, m/s^2 per axis) on the carried velocity
         and bias (IR variants): a wrong graph correction fed back through the gains can
         otherwise grow the state without bound (seen once in the tunnel: a 1e11 m estimate).
+    graph_layout: how a step's graphs reach the graph network: ``dense`` (padded tensors,
+        `nrio.graphs.builder.DenseGraphs`: masked softmaxes, no scatter) or ``sparse``
+        (`torch_geometric` `HeteroData`). The same graphs and the same outputs to float rounding
+        (tests/models/test_fast_paths.py); they differ in speed only (bench/results.md).
     """
 
     def __init__(
@@ -85,6 +91,7 @@ class RangingOdometry(nn.Module):
         bias_gain: float = 0.02,
         max_speed: float = 20.0,
         max_accel_bias: float = 1.0,
+        graph_layout: str = "dense",
     ):
         super().__init__()
         self.name = name
@@ -102,6 +109,9 @@ class RangingOdometry(nn.Module):
             anchor_dim=ANCHOR_DIM + 4 * int(prior_residual), tag_dim=TAG_DIM, body_dim=body_dim
         )
         self.max_speed, self.max_accel_bias = float(max_speed), float(max_accel_bias)
+        if graph_layout not in GRAPH_BUILDERS:
+            raise ValueError(f"graph_layout must be one of {sorted(GRAPH_BUILDERS)}: {graph_layout!r}")
+        self.graph_layout = graph_layout
         if inertial is not None:
             self.velocity_gain_logit = nn.Parameter(_logit(velocity_gain).expand(3).clone())
             self.bias_gain_logit = nn.Parameter(_logit(bias_gain).expand(3).clone())
@@ -198,7 +208,7 @@ class RangingOdometry(nn.Module):
             resid = ((x["ranges"] - pred) * x["mask"]).clamp(-1.0, 1.0)[..., None]
             resid = resid / self.residual_scale
             extra = torch.cat([resid, diff / pred[..., None]], dim=-1)
-        graph = build_graphs(
+        graph = GRAPH_BUILDERS[self.graph_layout](
             anchors_n / s,
             x["ranges"] / s,
             x["mask"],

@@ -8,7 +8,7 @@ from torch import Tensor, nn
 from torch_geometric.data import HeteroData
 from torch_geometric.nn import GATConv, HeteroConv
 
-from nrio.graphs.builder import ANCHOR_TO_TAG, EDGE_TYPES, TAG_TO_BODY
+from nrio.graphs.builder import ANCHOR_TO_TAG, EDGE_TYPES, TAG_TO_BODY, DenseGraphs
 
 NODE_TYPES = ("anchor", "tag", "body")
 
@@ -96,8 +96,12 @@ class UWBGraphNet(nn.Module):
         nn.init.zeros_(self.head[-1].weight)
         nn.init.zeros_(self.head[-1].bias)
 
-    def forward(self, graph: HeteroData) -> Tensor:
+    def forward(self, graph: HeteroData | DenseGraphs) -> Tensor:
         """Returns [B, 6]: translation correction (3) and rotation-vector correction (3) in N."""
+        if isinstance(graph, DenseGraphs):
+            if self._fast_ok(graph):
+                return self._forward_dense(graph)
+            graph = graph.to_hetero()
         if self._fast_ok(graph):
             return self._forward_fast(graph)
         return self._forward_pyg(graph)
@@ -111,12 +115,12 @@ class UWBGraphNet(nn.Module):
         return self.head(torch.cat([x["body"], graph["body"].x], dim=-1))
 
     # ---------------------------------------------------------------------- fused path
-    def _fast_ok(self, graph: HeteroData) -> bool:
+    def _fast_ok(self, graph: HeteroData | DenseGraphs) -> bool:
         return (
             self.fast
             and self.aggr == "sum"
             and not (self.training and self.dropout > 0)  # PyG's dropout draws per edge
-            and bool(getattr(graph, "single_source", False))
+            and (isinstance(graph, DenseGraphs) or bool(getattr(graph, "single_source", False)))
         )
 
     def _plans(self) -> list[dict]:
@@ -198,6 +202,73 @@ class UWBGraphNet(nn.Module):
         # projections that never reach the body) may get zero or no gradient where PyG's path
         # gives them ~1e-16 or none: their values never change an output.
         return _run_mlp(self.head, torch.cat([x["body"], graph["body"].x], dim=-1))
+
+    def _forward_dense(self, g: DenseGraphs) -> Tensor:
+        """`_forward_fast` on padded tensors: the segment softmaxes become masked softmaxes
+        over the anchors of a tag and over the tags of an item; node embeddings are kept as
+        2-D matrices (one matmul per node type and layer, the biases folded in)."""
+        hid, H = self.hidden, self.heads
+        d = hid // H
+        B, M, A = g.measured.shape
+        x_a = _run_mlp(self.encoders["anchor"], g.anchor_x.reshape(B * M * A, g.anchor_x.shape[-1]))
+        x_t = _run_mlp(self.encoders["tag"], g.tag_x.reshape(B * M, g.tag_x.shape[-1]))
+        x_b = _run_mlp(self.encoders["body"], g.body_x)
+        # edges that exist: 1 / 0 weights and 0 / -1e30 logit offsets
+        keep_a = g.measured[..., None].to(x_a.dtype)  # [B,M,A,1]
+        keep_t = g.tag_valid[..., None].to(x_a.dtype)  # [B,M,1]
+        off_a, off_t = (keep_a - 1) * 1e30, (keep_t - 1) * 1e30
+        for norms, plan in zip(self.norms, self._dense_plans(), strict=True):
+            a2t, t2b = plan["a2t"], plan["t2b"]
+            v_a, s_a = torch.mm(x_a, plan["anchor_t"]).view(B, M, A, hid + H).split([hid, H], -1)
+            pt = torch.addmm(plan["tag_bias"], x_t, plan["tag_t"]).view(B, M, 2 * hid + 2 * H)
+            msg_a, v_t, s_t, dst_a = pt.split([hid, hid, H, H], -1)
+            msg_b, dst_t = torch.addmm(plan["body_bias"], x_b, plan["body_t"]).split([hid, H], -1)
+            # tag <- its anchors (attention over A) + its body (a single edge)
+            e = F.leaky_relu(s_a + dst_a[:, :, None], a2t.negative_slope) + off_a
+            alpha = torch.softmax(e, dim=2) * keep_a  # [B,M,A,H]
+            out_t = (alpha[..., None] * v_a.view(B, M, A, H, d)).sum(2).view(B, M, hid)
+            out_t = out_t + msg_b[:, None]
+            # body <- its tags (attention over M)
+            e = F.leaky_relu(s_t + dst_t[:, None], t2b.negative_slope) + off_t
+            alpha = torch.softmax(e, dim=1) * keep_t  # [B,M,H]
+            out_b = (alpha[..., None] * v_t.view(B, M, H, d)).sum(1).view(B, hid) + t2b.bias
+            # anchor <- its tag (a single edge: the softmax is 1)
+            x_a = x_a.view(B, M, A, hid) + F.elu(msg_a)[:, :, None]
+            x_a = _layer_norm(norms["anchor"], x_a).view(B * M * A, hid)
+            x_t = _layer_norm(norms["tag"], x_t + F.elu(out_t).view(B * M, hid))
+            x_b = _layer_norm(norms["body"], x_b + F.elu(out_b))
+        return _run_mlp(self.head, torch.cat([x_b, g.body_x], dim=-1))
+
+    def _dense_plans(self) -> list[dict]:
+        """`_plans` transposed for ``x @ W``, with the single-edge messages' biases folded in:
+        the tag's projection carries tag -> anchor's bias, the body's the two biases every
+        tag's update adds (anchor -> tag's, whose softmax may be empty, and body -> tag's)."""
+        out = []
+        for plan in self._plans():
+            if "tag_bias" not in plan:
+                a2t, t2a, t2b, b2t = plan["convs"]
+                hid = self.hidden
+                tag_bias = torch.zeros(plan["tag"].shape[0], dtype=t2a.bias.dtype)
+                body_bias = torch.zeros(plan["body"].shape[0], dtype=t2a.bias.dtype)
+                tag_bias = torch.cat([t2a.bias, tag_bias[hid:]])
+                body_bias = torch.cat([a2t.bias + b2t.bias, body_bias[hid:]])
+                plan.update(
+                    a2t=a2t,
+                    t2b=t2b,
+                    anchor_t=plan["anchor"].t(),
+                    tag_t=plan["tag"].t(),
+                    body_t=plan["body"].t(),
+                    tag_bias=tag_bias,
+                    body_bias=body_bias,
+                )
+            out.append(plan)
+        return out
+
+
+def _masked_softmax(e: Tensor, keep: Tensor, dim: int) -> Tensor:
+    """Softmax of ``e`` over ``dim`` among the entries where ``keep``; 0 elsewhere, and all 0
+    where none is kept (a node without incoming edges gets no message)."""
+    return torch.softmax(e.masked_fill(~keep, -1e30), dim=dim) * keep
 
 
 def _run_mlp(seq: nn.Sequential, x: Tensor) -> Tensor:

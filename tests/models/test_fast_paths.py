@@ -8,20 +8,22 @@ import pytest
 import torch
 
 from nrio.data.synthetic import make_sequence
-from nrio.graphs.builder import build_graphs
+from nrio.graphs.builder import DenseGraphs, build_dense_graphs, build_graphs
 from nrio.localizer import _FrameULS, linear_init
 from nrio.lsq.uls import solve_poses, solve_sequence
 from nrio.models.uwb_gat import UWBGraphNet
 
 
-def _graph(B=6, M=3, A=8, F=14, E=4, seed=0):
+def _graph(B=6, M=3, A=8, F=14, E=4, seed=0, builder=build_graphs):
     g = torch.Generator().manual_seed(seed)
     mask = torch.rand(B, M, A, generator=g) < 0.6
     mask[0] = False  # a graph without any anchor node
     mask[2, 1] = False  # a tag without anchors
+    mask[:, :, 5] = False  # an anchor no tag measured (the dense layout drops its column)
     tag_valid = torch.ones(B, M, dtype=torch.bool)
     tag_valid[1, 2] = False  # padding
-    return build_graphs(
+    tag_valid[3] = False  # an item without tags
+    return builder(
         torch.randn(B, A, 3, generator=g),
         torch.rand(B, M, A, generator=g) * 5,
         mask,
@@ -50,6 +52,46 @@ def test_fused_gat_equals_pyg_forward(hidden, heads, layers):
     assert getattr(g, "single_source", False)
     torch.testing.assert_close(fast, ref, rtol=1e-5, atol=1e-5 * ref.abs().max().item())
     torch.testing.assert_close(again, fast, rtol=0, atol=0)
+
+
+@pytest.mark.parametrize("hidden,heads,layers", [(64, 4, 4), (32, 1, 2), (48, 3, 3)])
+def test_dense_gat_equals_pyg_forward(hidden, heads, layers):
+    net = _net(hidden=hidden, heads=heads, layers=layers).eval()
+    dense = _graph(builder=build_dense_graphs)
+    assert isinstance(dense, DenseGraphs) and dense.anchor_x.shape[2] == 7  # column 5 dropped
+    with torch.no_grad():
+        ref = net._forward_pyg(_graph())
+        out = net(dense)
+        # the same graphs: converted back, the PyG modules give the sparse layout's result
+        torch.testing.assert_close(net._forward_pyg(dense.to_hetero()), ref, rtol=0, atol=0)
+    torch.testing.assert_close(out, ref, rtol=1e-5, atol=1e-5 * ref.abs().max().item())
+
+
+def test_dense_gat_gradients_equal_pyg():
+    net = _net().train()
+    params = list(net.parameters())
+    loss = net._forward_pyg(_graph(seed=1)).square().sum()
+    ref = torch.autograd.grad(loss, params, allow_unused=True)
+    loss = net(_graph(seed=1, builder=build_dense_graphs)).square().sum()
+    dense = torch.autograd.grad(loss, params, allow_unused=True)
+    for (name, p), a, b in zip(net.named_parameters(), ref, dense, strict=True):
+        # parameters without effect on the output: no gradient / ~0 in either path
+        a = torch.zeros_like(p) if a is None else a
+        b = torch.zeros_like(p) if b is None else b
+        scale = max(a.abs().max().item(), b.abs().max().item(), 1e-6)
+        assert (a - b).abs().max().item() <= 1e-4 * scale + 1e-9, name
+
+
+def test_dense_graphs_fall_back_to_pyg():
+    """Where the fused layers do not apply (attention dropout), dense graphs run the PyG
+    modules on their sparse form."""
+    net = _net(dropout=0.5).train()
+    dense = _graph(builder=build_dense_graphs)
+    assert not net._fast_ok(dense)
+    torch.manual_seed(0)
+    out = net(dense)
+    torch.manual_seed(0)
+    torch.testing.assert_close(out, net._forward_pyg(_graph()), rtol=0, atol=0)
 
 
 def test_fused_gat_on_a_batch_without_anchor_nodes():
