@@ -34,6 +34,7 @@ module:                  # nrio.training.module.NRIOModule
   init_tilt_sigma_deg: 0.0   # roll/pitch noise on the start (6-DoF scenes)
   init_vel_sigma: 0.1    # m/s, noise on the ground-truth start velocity (IR variants)
   init_uls_prob: 0.3     # probability of starting a window from its ULS pose instead
+  init_yaw_lost_prob: 0.0  # probability of starting a window with a random heading instead
   tbptt: null            # truncated BPTT length in steps (null: whole window)
 augment:
   anchor_dropout: {p: 0.1, p_measurement: 0.02}

@@ -31,6 +31,10 @@ class NRIOModule(L.LightningModule):
         init_tilt_sigma_deg: std (degrees) of roll and pitch noise on that start pose (6-DoF
             sequences only).
         init_uls_prob: probability that a training window starts from its ULS pose instead.
+        init_yaw_lost_prob: probability that a training window starts with a uniformly random
+            heading instead (a lost heading, which the model must find again from the ranges:
+            without such windows a heading error beyond the training noise can grow into a
+            lasting 180-degree flip on a long online run).
         init_vel_sigma: std (m/s) of the noise on the ground-truth start velocity of a training
             window (IR variants; validation windows start at rest, like an online run).
         tbptt: truncated back-propagation length (steps; None = the whole window).
@@ -50,6 +54,7 @@ class NRIOModule(L.LightningModule):
         init_yaw_sigma_deg: float = 3.0,
         init_tilt_sigma_deg: float = 0.0,
         init_uls_prob: float = 0.3,
+        init_yaw_lost_prob: float = 0.0,
         init_vel_sigma: float = 0.1,
         tbptt: int | None = None,
         config: dict | None = None,
@@ -64,6 +69,7 @@ class NRIOModule(L.LightningModule):
         self.init_yaw_sigma = math.radians(init_yaw_sigma_deg)
         self.init_tilt_sigma = math.radians(init_tilt_sigma_deg)
         self.init_uls_prob = init_uls_prob
+        self.init_yaw_lost_prob = init_yaw_lost_prob
         self.init_vel_sigma = init_vel_sigma
         self.tbptt = tbptt
         self.config = dict(config or {})
@@ -105,6 +111,10 @@ class NRIOModule(L.LightningModule):
         rotvec = torch.randn(B, 3, dtype=p_gt.dtype, device=p_gt.device)
         tilt = torch.where(batch["planar"], 0.0, self.init_tilt_sigma)[:, None]
         rotvec = rotvec * torch.cat([tilt, tilt, torch.full_like(tilt, self.init_yaw_sigma)], -1)
+        if self.init_yaw_lost_prob > 0:  # (no extra draws otherwise: seeds reproduce old runs)
+            lost = torch.rand(B, device=p_gt.device) < self.init_yaw_lost_prob
+            yaw = (torch.rand(B, dtype=p_gt.dtype, device=p_gt.device) * 2 - 1) * math.pi
+            rotvec[:, 2] = torch.where(lost, yaw, rotvec[:, 2])
         dR = roma.rotvec_to_rotmat(rotvec)
         p0, R0 = p_gt + noise_p, dR @ R_gt
         use_uls = uls_ok & (torch.rand(B, device=p_gt.device) < self.init_uls_prob)
