@@ -28,7 +28,6 @@ from hydra.utils import instantiate
 
 from nrio.data.sequence import Meta
 from nrio.geometry.nominal import NominalFrameTracker, anchor_plane
-from nrio.geometry.rotations import pr_to_poses
 from nrio.lsq.frame import FrameSolver, _matrix_to_quat, _quat_to_matrix
 from nrio.lsq.uls import (
     MIRROR_THRESHOLD,
@@ -212,7 +211,8 @@ class Localizer:
             self.state = self.model.initial_state(x["uls_pos_w"], x["uls_R_w"], f_b=f_b)
             self.valid = True
         self.state, _ = self.model.step(self.state, x)
-        pose = pr_to_poses(self.state["p"].double(), self.state["R"].double())[0].numpy()
+        R = self.state["R"][0].double().numpy()
+        pose = np.concatenate([self.state["p"][0].double().numpy(), _matrix_to_quat(R)])
         if not np.isfinite(pose).all():
             raise FloatingPointError(f"{self.model.name}: non-finite pose at t={t}")
         return pose

@@ -32,7 +32,10 @@ def poses_to_pr(poses: Tensor) -> tuple[Tensor, Tensor]:
 
 
 def pr_to_poses(p: Tensor, R: Tensor) -> Tensor:
-    return torch.cat([p, roma.rotmat_to_unitquat(R)], dim=-1)
+    """Poses [..., 7] (x y z qx qy qz qw) from positions and rotation matrices; the quaternion
+    sign is fixed to qw >= 0 (as `nrio.lsq.frame._matrix_to_quat`'s)."""
+    q = roma.rotmat_to_unitquat(R)
+    return torch.cat([p, torch.where(q[..., 3:] < 0, -q, q)], dim=-1)
 
 
 def level_with_gravity(R: Tensor, f_b: Tensor) -> Tensor:

@@ -53,7 +53,8 @@ def build_graphs(
         tag -> body are their source nodes in order; tag -> anchor and body -> tag have one
         edge per target node, in the targets' order).
     """
-    return _hetero(_anchor_features(anchors_n, ranges, anchor_extra), mask, tags_b, tag_valid, body_x)
+    anchor_x = _anchor_features(anchors_n, ranges, anchor_extra)
+    return _hetero(anchor_x, mask, tags_b, tag_valid, body_x)
 
 
 def _anchor_features(anchors_n: Tensor, ranges: Tensor, extra: Tensor | None) -> Tensor:

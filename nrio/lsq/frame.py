@@ -79,7 +79,8 @@ def _matrix_to_quat(R: np.ndarray) -> np.ndarray:
         s = 2 * math.sqrt(1 + R[2, 2] - R[0, 0] - R[1, 1])
         q = [(R[0, 2] + R[2, 0]) / s, (R[1, 2] + R[2, 1]) / s, s / 4, (R[1, 0] - R[0, 1]) / s]
     q = np.array(q)
-    return q / np.linalg.norm(q)
+    q /= np.linalg.norm(q)
+    return -q if q[3] < 0 else q  # the sign convention of `pr_to_poses`: qw >= 0
 
 
 class FrameSolver:

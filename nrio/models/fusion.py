@@ -110,7 +110,8 @@ class RangingOdometry(nn.Module):
         )
         self.max_speed, self.max_accel_bias = float(max_speed), float(max_accel_bias)
         if graph_layout not in GRAPH_BUILDERS:
-            raise ValueError(f"graph_layout must be one of {sorted(GRAPH_BUILDERS)}: {graph_layout!r}")
+            choices = sorted(GRAPH_BUILDERS)
+            raise ValueError(f"graph_layout must be one of {choices}, not {graph_layout!r}")
         self.graph_layout = graph_layout
         if inertial is not None:
             self.velocity_gain_logit = nn.Parameter(_logit(velocity_gain).expand(3).clone())
