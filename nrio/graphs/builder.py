@@ -136,17 +136,32 @@ def build_dense_graphs(
     tag_valid: Tensor,
     body_x: Tensor,
     anchor_extra: Tensor | None = None,
-) -> DenseGraphs:
-    """`build_graphs` (same arguments) as `DenseGraphs`."""
+    min_fill: float = 0.0,
+) -> DenseGraphs | HeteroData:
+    """`build_graphs` (same arguments) as `DenseGraphs`; as `build_graphs`' `HeteroData` instead
+    where fewer than ``min_fill`` of the padded slots hold a measurement (a batch of windows
+    spread along a long tunnel: most slots would be padding, the sparse layout is faster)."""
     measured = mask & tag_valid[:, :, None]
     seen = measured.any(1).any(0)  # [A]
-    if not bool(seen.all()):
+    n_seen = int(seen.sum())
+    if min_fill > 0 and int(measured.sum()) < min_fill * measured.shape[0] * mask.shape[1] * n_seen:
+        return build_graphs(anchors_n, ranges, mask, tags_b, tag_valid, body_x, anchor_extra)
+    if n_seen < len(seen):
         cols = seen.nonzero()[:, 0]
         anchors_n, ranges, measured = anchors_n[:, cols], ranges[..., cols], measured[..., cols]
         anchor_extra = None if anchor_extra is None else anchor_extra[:, :, cols]
     return DenseGraphs(
         _anchor_features(anchors_n, ranges, anchor_extra), measured, tags_b, tag_valid, body_x
     )
+
+
+def build_graphs_auto(*args, **kw) -> DenseGraphs | HeteroData:
+    """`build_dense_graphs` where at least half of the padded slots are measured, else
+    `build_graphs` (the ``auto`` layout)."""
+    return build_dense_graphs(*args, **kw, min_fill=AUTO_MIN_FILL)
+
+
+AUTO_MIN_FILL = 0.5  # measured share of the padded (item, tag, anchor) slots for dense graphs
 
 
 def anchors_per_item(graph: HeteroData) -> Tensor:

@@ -29,9 +29,9 @@ from torch import Tensor, nn
 
 from nrio.geometry.nominal import points_n_to_w, points_w_to_n, rotations_w_to_n
 from nrio.geometry.rotations import level_with_gravity, rotmat_to_6d, yaw_of, yaw_rotmat
-from nrio.graphs.builder import build_dense_graphs, build_graphs
+from nrio.graphs.builder import build_dense_graphs, build_graphs, build_graphs_auto
 
-GRAPH_BUILDERS = {"dense": build_dense_graphs, "sparse": build_graphs}
+GRAPH_BUILDERS = {"auto": build_graphs_auto, "dense": build_dense_graphs, "sparse": build_graphs}
 
 STEP_INPUTS = ("n_center", "n_rot", "ranges", "mask", "uls_pos_w", "uls_valid", "uls_R_w")
 IMU_INPUTS = ("imu", "imu_dt", "imu_mask", "step_dt")
@@ -72,9 +72,12 @@ class RangingOdometry(nn.Module):
         and bias (IR variants): a wrong graph correction fed back through the gains can
         otherwise grow the state without bound (seen once in the tunnel: a 1e11 m estimate).
     graph_layout: how a step's graphs reach the graph network: ``dense`` (padded tensors,
-        `nrio.graphs.builder.DenseGraphs`: masked softmaxes, no scatter) or ``sparse``
-        (`torch_geometric` `HeteroData`). The same graphs and the same outputs to float rounding
-        (tests/models/test_fast_paths.py); they differ in speed only (bench/results.md).
+        `nrio.graphs.builder.DenseGraphs`: masked softmaxes, no scatter), ``sparse``
+        (`torch_geometric` `HeteroData`) or ``auto`` (default: dense where at least half of the
+        padded slots are measured, as in an online step or an indoor batch; sparse for batches
+        of windows spread over many anchors). The same graphs and the same outputs to float
+        rounding (tests/models/test_fast_paths.py); they differ in speed only
+        (bench/results.md).
     """
 
     def __init__(
@@ -91,7 +94,7 @@ class RangingOdometry(nn.Module):
         bias_gain: float = 0.02,
         max_speed: float = 20.0,
         max_accel_bias: float = 1.0,
-        graph_layout: str = "dense",
+        graph_layout: str = "auto",
     ):
         super().__init__()
         self.name = name

@@ -6,9 +6,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from torch_geometric.data import HeteroData
 
 from nrio.data.synthetic import make_sequence
-from nrio.graphs.builder import DenseGraphs, build_dense_graphs, build_graphs
+from nrio.graphs.builder import DenseGraphs, build_dense_graphs, build_graphs, build_graphs_auto
 from nrio.localizer import _FrameULS, linear_init
 from nrio.lsq.uls import solve_poses, solve_sequence
 from nrio.models.uwb_gat import UWBGraphNet
@@ -80,6 +81,34 @@ def test_dense_gat_gradients_equal_pyg():
         b = torch.zeros_like(p) if b is None else b
         scale = max(a.abs().max().item(), b.abs().max().item(), 1e-6)
         assert (a - b).abs().max().item() <= 1e-4 * scale + 1e-9, name
+
+
+def test_auto_layout_is_dense_where_the_slots_are_measured():
+    """``auto``: dense graphs for a full online step, sparse ones for a batch spread over many
+    anchors (most padded slots empty); either way the network's output is the same."""
+    net = _net().eval()
+    g = torch.Generator().manual_seed(3)
+    B, M, A = 4, 3, 40
+    full = torch.ones(1, M, 8, dtype=torch.bool)
+    spread = torch.zeros(B, M, A, dtype=torch.bool)
+    for b in range(B):  # each window sees its own 8 of the 40 anchors
+        spread[b, :, 8 * b : 8 * b + 8] = True
+    for mask, layout in ((full, DenseGraphs), (spread, HeteroData)):
+        n, a = mask.shape[0], mask.shape[2]
+        args = (
+            torch.randn(n, a, 3, generator=g),
+            torch.rand(n, M, a, generator=g) * 5 * mask,
+            mask,
+            torch.randn(n, M, 3, generator=g),
+            torch.ones(n, M, dtype=torch.bool),
+            torch.randn(n, 14, generator=g),
+        )
+        kw = {"anchor_extra": torch.randn(n, M, a, 4, generator=g)}
+        graph = build_graphs_auto(*args, **kw)
+        assert isinstance(graph, layout)
+        with torch.no_grad():
+            ref = net._forward_pyg(build_graphs(*args, **kw))
+            torch.testing.assert_close(net(graph), ref, rtol=1e-5, atol=1e-5)
 
 
 def test_dense_graphs_fall_back_to_pyg():
