@@ -6,12 +6,14 @@ own previous estimate; no ground truth is used after the start.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import torch
 
 from nrio.data.sequence import Sequence
 from nrio.data.trajectory import Trajectory
-from nrio.geometry.rotations import pr_to_poses
+from nrio.geometry.rotations import pr_to_poses, yaw_rotmat
 from nrio.models.fusion import STATIC_INPUTS, RangingOdometry
 from nrio.training.prepare import first_valid_uls, prepare_sequence
 
@@ -29,7 +31,10 @@ def run_online(
 
 @torch.no_grad()
 def run_online_many(
-    model: RangingOdometry, preps: list[dict[str, torch.Tensor]], threads: int = 1
+    model: RangingOdometry,
+    preps: list[dict[str, torch.Tensor]],
+    threads: int = 1,
+    start_yaw_deg: float = 0.0,
 ) -> list[tuple[np.ndarray, np.ndarray]]:
     """`run_online` over several sequences at once: one batched step per time step.
 
@@ -67,6 +72,9 @@ def run_online_many(
                 for p, k in zip(preps, k0, strict=True)
             ]
         )
+    if start_yaw_deg:  # a wrong start heading (robustness studies: bench/recovery.py)
+        yaw = torch.full((len(preps),), math.radians(start_yaw_deg), dtype=R0.dtype)
+        R0 = yaw_rotmat(yaw) @ R0
     state = model.initial_state(p0, R0, f_b=f_b)
     static = {k: batch[k] for k in STATIC_INPUTS}
     B = len(preps)
@@ -104,20 +112,31 @@ class ModelMethod:
 
     needs_training = False
 
-    def __init__(self, model: RangingOdometry, uls: dict | None = None, name: str | None = None):
+    def __init__(
+        self,
+        model: RangingOdometry,
+        uls: dict | None = None,
+        name: str | None = None,
+        start_yaw_deg: float = 0.0,
+    ):
+        """``start_yaw_deg``: turn every start pose by this yaw (default 0: the ULS pose)."""
         self.model, self.uls, self.name = model, dict(uls or {}), name or model.name
+        self.start_yaw_deg = float(start_yaw_deg)
 
     def fit(self, train):
         return self
 
     def estimate(self, seq: Sequence) -> Trajectory:
-        poses, valid = run_online(self.model, prepare_sequence(seq, self.uls))
-        return Trajectory(seq.t, poses, valid)
+        return self.estimate_many([seq])[0]
 
     def estimate_many(self, seqs: list[Sequence]) -> list[Trajectory]:
         """All sequences in one batched online pass (`run_online_many`)."""
         preps = [prepare_sequence(s, self.uls) for s in seqs]
         return [
             Trajectory(s.t, poses, valid)
-            for s, (poses, valid) in zip(seqs, run_online_many(self.model, preps), strict=True)
+            for s, (poses, valid) in zip(
+                seqs,
+                run_online_many(self.model, preps, start_yaw_deg=self.start_yaw_deg),
+                strict=True,
+            )
         ]

@@ -111,3 +111,23 @@ def test_batched_online_pass_equals_one_by_one(trained):
         ref, ref_valid = run_online(model, prep)
         np.testing.assert_allclose(poses, ref, rtol=1e-5, atol=1e-4)  # float32 over 80 steps
         np.testing.assert_array_equal(valid, ref_valid)
+
+
+def test_online_pass_from_a_turned_start(trained):
+    """``start_yaw_deg`` turns the start heading (bench/recovery.py): with a zero graph head
+    (every step returns its prior, here the IMU's) the turned run starts 90 degrees off the
+    plain one, at the same position."""
+    from nrio.geometry.poses import quat_to_yaw
+    from nrio.training.online import run_online_many
+
+    root, ckpt = trained
+    model, info = load_model(ckpt)
+    model.graph_net.head[-1].weight.data.zero_()
+    model.graph_net.head[-1].bias.data.zero_()
+    prep = prepare_sequence(read_sequence(root / "a"), info["prior_uls"])
+    (plain, _), (turned, _) = (
+        run_online_many(model, [prep], start_yaw_deg=d)[0] for d in (0.0, 90.0)
+    )
+    dyaw = np.degrees(quat_to_yaw(turned[:3, 3:7]) - quat_to_yaw(plain[:3, 3:7]))
+    np.testing.assert_allclose((dyaw + 180) % 360 - 180, 90.0, atol=0.05)
+    np.testing.assert_allclose(turned[0, :3], plain[0, :3], atol=1e-5)
