@@ -101,7 +101,7 @@ def time_localizer(
     steps, dt0 = stream_inputs(seq)
     if max_steps:
         steps = steps[: warmup + max_steps]
-    all_times = []
+    all_times, all_uls = [], []
     for _ in range(repeats):
         loc = Localizer(
             model,
@@ -117,15 +117,31 @@ def time_localizer(
         if from_gt:  # start running at once (ULS may never solve, e.g. one tag: no heading)
             gt = torch.from_numpy(seq.gt_at_steps()[:1]).to(loc.dtype)
             loc.state = model.initial_state(gt[:, :3], roma.unitquat_to_rotmat(gt[:, 3:]))
-        times = []
+        times, uls_times = [], []
+        frame = getattr(loc, "_frame", None)
+        if frame is not None:  # time the one-frame ULS inside the step (0 where not solved)
+            solve = frame.solve
+
+            def timed_solve(*a, _solve=solve, _acc=uls_times, **k):
+                t0 = time.perf_counter()
+                out = _solve(*a, **k)
+                _acc[-1] += time.perf_counter() - t0
+                return out
+
+            frame.solve = timed_solve
         for t, r, imu_t, imu in steps:
+            uls_times.append(0.0)
             t0 = time.perf_counter()
             loc.step(t, r, imu_t=imu_t, imu=imu)
             times.append(time.perf_counter() - t0)
         all_times.append(times[warmup:])
+        all_uls.append(uls_times[warmup:])
     a = np.array(all_times) * 1e3
+    best_i = a.argmin(axis=0)
     best = a.min(axis=0)
+    uls_best = (np.array(all_uls) * 1e3)[best_i, np.arange(a.shape[1])]
     return {
+        "uls_best_p50": pct(uls_best, 50),
         "steps": a.shape[1],
         "p50": pct(a, 50),
         "p99": pct(a, 99),
@@ -165,8 +181,9 @@ def bench_latency(repeats: int, quick: bool) -> list[dict]:
 def write_latency(rows: list[dict], repeats: int) -> None:
     lines = [
         "| anchors x tags | variant | code path | steps | ranges/step | p50 [ms] | p99 [ms] "
-        "| best-of p50 [ms] | best-of p99 [ms] | target p50 | met | load avg 1/5/15 min |",
-        "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---|---|",
+        "| best-of p50 [ms] | best-of p99 [ms] | of which ULS, p50 [ms] | target p50 | met "
+        "| load avg 1/5/15 min |",
+        "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---|---|",
     ]
     for r in rows:
         tgt = TARGET_MS[r["variant"]]
@@ -174,7 +191,7 @@ def write_latency(rows: list[dict], repeats: int) -> None:
         lines.append(
             f"| {r['geometry']} | {r['variant']} | {r['path']} | {r['steps']} | {r['ranges']:.1f} "
             f"| {r['p50']:.3f} | {r['p99']:.3f} | {r['best_p50']:.3f} | {r['best_p99']:.3f} "
-            f"| {tgt:.0f} ms | {met} | {r['load']} |"
+            f"| {r['uls_best_p50']:.3f} | {tgt:.0f} ms | {met} | {r['load']} |"
         )
     update_section(
         "Online step latency (Localizer)",
@@ -186,7 +203,9 @@ def write_latency(rows: list[dict], repeats: int) -> None:
         "step twice, for the pose and its mirror image). fast: this code; before: the PyG "
         "modules and the batched torch ULS on one frame (one replay of fewer steps). Raw: all "
         f"timings of {repeats} replays; best-of: per step the fastest replay (the cost without "
-        "preemption by the other processes of this shared machine; 'met' judges it). "
+        "preemption by the other processes of this shared machine; 'met' judges it); of which "
+        "ULS: the one-frame ULS solve inside those best-of steps (UG does not solve it once "
+        "running; the 'before' path's torch ULS is not split out). "
         f"Machine: {machine()}.\n\n" + "\n".join(lines),
     )
 
