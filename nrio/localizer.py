@@ -268,6 +268,12 @@ class _FrameULS:
         self.planar, self.height = planar, height
         self.plane = anchor_plane(anchors_w)  # centre, axes, spreads, coplanar
         self.mirrored = self.plane[3] and not planar
+        if planar:
+            self.system = _LinearTags(anchors_w, tags_b[:, 2] + height)
+        else:  # in the anchors' principal frame (see `linear_init`)
+            center, R_f, _, flat = self.plane
+            a_f = (anchors_w - center) @ R_f
+            self.system = _LinearTags(a_f, np.zeros(len(tags_b)) if flat else None)
 
     def solve(self, ranges: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, bool]:
         first = -1.0 if self.side is None else self.side
@@ -302,36 +308,53 @@ class _FrameULS:
 
     def _solve_from(self, ranges, mask, side: float):
         init = linear_init(
-            ranges, mask, self.anchors, self.tags, self.planar, self.height, side, self.plane
+            ranges,
+            mask,
+            self.anchors,
+            self.tags,
+            self.planar,
+            self.height,
+            side,
+            self.plane,
+            self.system,
         )
         pose, status, _, _ = self.solver.solve(ranges, mask, init)
         return pose, status
 
 
-def _linear_tags(ranges, mask, anchors, tags_z=None):
-    """`nrio.lsq.uls._linear_tag_positions` for one frame: q [M,3], usable [M], last unknown."""
-    w = mask.astype(np.float64)
-    if tags_z is not None:
-        a_xy = anchors[:, :2]
-        dz2 = (tags_z[:, None] - anchors[None, :, 2]) ** 2
-        rows = np.concatenate([-2 * a_xy, np.ones((len(anchors), 1))], axis=1)
-        b = ranges**2 - dz2 - (a_xy**2).sum(-1)
-        need = 3
-    else:
-        rows = np.concatenate([-2 * anchors, np.ones((len(anchors), 1))], axis=1)
-        b = ranges**2 - (anchors**2).sum(-1)
-        need = 4
-    n = rows.shape[1]
-    AtA = (w @ (rows[:, :, None] * rows[:, None, :]).reshape(len(rows), -1)).reshape(-1, n, n)
-    Atb = (w * b) @ rows
-    scale = np.maximum(np.einsum("mii->m", AtA) / n, 1.0)[:, None, None]
-    sol = np.linalg.solve(AtA + 1e-9 * scale * np.eye(n), Atb[..., None])[..., 0]
-    usable = mask.sum(-1) >= need
-    if tags_z is not None:
-        q = np.concatenate([sol[:, :2], tags_z[:, None]], axis=1)
-    else:
-        q = sol[:, :3]
-    return np.where(usable[:, None], q, 0.0), usable, sol[:, -1]
+class _LinearTags:
+    """`nrio.lsq.uls._linear_tag_positions` for one frame, with what depends on the anchors
+    (and, planar, the tags' heights) computed once: ``__call__(ranges, mask)`` -> q [M,3],
+    usable [M], the last unknown [M]."""
+
+    def __init__(self, anchors: np.ndarray, tags_z: np.ndarray | None = None):
+        if tags_z is not None:
+            a_xy = anchors[:, :2]
+            self.rows = np.concatenate([-2 * a_xy, np.ones((len(anchors), 1))], axis=1)
+            dz2 = (tags_z[:, None] - anchors[None, :, 2]) ** 2
+            self.b0 = -dz2 - (a_xy**2).sum(-1)  # [M,A]
+            self.need = 3
+        else:
+            self.rows = np.concatenate([-2 * anchors, np.ones((len(anchors), 1))], axis=1)
+            self.b0 = -(anchors**2).sum(-1)  # [A]
+            self.need = 4
+        self.tags_z = tags_z
+        n = self.n = self.rows.shape[1]
+        self.outer = (self.rows[:, :, None] * self.rows[:, None, :]).reshape(len(self.rows), -1)
+        self.eye = 1e-9 * np.eye(n)
+
+    def __call__(self, ranges, mask):
+        w = mask.astype(np.float64)
+        AtA = (w @ self.outer).reshape(-1, self.n, self.n)
+        Atb = (w * (ranges**2 + self.b0)) @ self.rows
+        scale = np.maximum(np.einsum("mii->m", AtA) / self.n, 1.0)[:, None, None]
+        sol = np.linalg.solve(AtA + scale * self.eye, Atb[..., None])[..., 0]
+        usable = mask.sum(-1) >= self.need
+        if self.tags_z is not None:
+            q = np.concatenate([sol[:, :2], self.tags_z[:, None]], axis=1)
+        else:
+            q = sol[:, :3]
+        return np.where(usable[:, None], q, 0.0), usable, sol[:, -1]
 
 
 def rigid_fit(tags_b: np.ndarray, q: np.ndarray, w: np.ndarray | None = None):
@@ -345,31 +368,32 @@ def rigid_fit(tags_b: np.ndarray, q: np.ndarray, w: np.ndarray | None = None):
     return R, mq - R @ mt
 
 
-def linear_init(ranges, mask, anchors, tags_b, planar, height, side=-1.0, plane=None):
+def linear_init(ranges, mask, anchors, tags_b, planar, height, side=-1.0, plane=None, system=None):
     """The initial pose [7] of `solve_poses` (`nrio.lsq.uls._initial_state`) for one frame
-    (``plane``: `anchor_plane` of the anchors, computed when not given)."""
+    (``plane``: `anchor_plane` of the anchors, computed when not given; ``system``: the
+    `_LinearTags` of these anchors and tags, built when not given)."""
     centroid = anchors.mean(0)
     if planar:
-        q, usable, _ = _linear_tags(ranges, mask, anchors, tags_b[:, 2] + height)
+        if system is None:
+            system = _LinearTags(anchors, tags_b[:, 2] + height)
+        q, usable, _ = system(ranges, mask)
         w = usable.astype(np.float64)
-        wsum = max(w.sum(), 1e-12)
-        q_c = (w[:, None] * q[:, :2]).sum(0) / wsum
-        t_c = (w @ tags_b[:, :2]) / wsum
-        qd, td = q[:, :2] - q_c, tags_b[:, :2] - t_c
-        cross = (w * (td[:, 0] * qd[:, 1] - td[:, 1] * qd[:, 0])).sum()
-        dot = (w * (td * qd).sum(-1)).sum()
-        yaw = float(np.arctan2(cross, dot)) if w.sum() >= 2 else 0.0
-        c, s = np.cos(yaw), np.sin(yaw)
-        xy = q_c - np.array([c * t_c[0] - s * t_c[1], s * t_c[0] + c * t_c[1]])
-        if w.sum() == 0:
-            xy = centroid[:2]
+        n = float(w.sum())
+        if n == 0:
+            return np.array([*centroid[:2], height, 0.0, 0.0, 0.0, 1.0])
+        # 2-D weighted Kabsch on complex numbers: q ~ e^(i yaw) t + xy
+        zq, zt = q[:, 0] + 1j * q[:, 1], tags_b[:, 0] + 1j * tags_b[:, 1]
+        mq, mt = (w @ zq) / n, (w @ zt) / n
+        yaw = float(np.angle(w @ (np.conj(zt - mt) * (zq - mq)))) if n >= 2 else 0.0
+        xy = mq - np.exp(1j * yaw) * mt
+        xy = (xy.real, xy.imag)
         return np.array([xy[0], xy[1], height, 0.0, 0.0, np.sin(yaw / 2), np.cos(yaw / 2)])
     center, R_f, _, flat = anchor_plane(anchors) if plane is None else plane
-    a_f = (anchors - center) @ R_f
-    if not flat:
-        q_f, usable, _ = _linear_tags(ranges, mask, a_f)
-    else:
-        q_f, usable, s2 = _linear_tags(ranges, mask, a_f, tags_z=np.zeros(len(tags_b)))
+    if system is None:  # in the anchors' principal frame
+        a_f = (anchors - center) @ R_f
+        system = _LinearTags(a_f, np.zeros(len(tags_b)) if flat else None)
+    q_f, usable, s2 = system(ranges, mask)
+    if flat:
         h = side * np.sqrt(np.maximum(s2 - (q_f[:, :2] ** 2).sum(-1), 0.0))
         q_f = np.concatenate([q_f[:, :2], h[:, None]], axis=1)
     q = q_f @ R_f.T + center
