@@ -11,7 +11,11 @@ windows:
 trainer:
   max_epochs: 10
 module:
-  init_yaw_sigma_deg: 15.0   # start windows with heading errors so that the model learns to fix them
+  # Start windows with heading errors so that the model learns to fix them. 15 degrees left
+  # two of six runs unable to find a lost heading (a 180-degree flip for seconds on mid; from a
+  # turned start on val: bench/recovery.py); 30 recovers from any start heading in 0.1 s at the
+  # same val error (3 seeds each, docs/results/README.md).
+  init_yaw_sigma_deg: 30.0
 model:
   length_scale: 3.0          # metres: the anchors span ~7 m x 6 m
   prior_residual: true       # per-measurement residual + direction at the prior (see fusion.py)
