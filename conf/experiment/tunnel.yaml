@@ -23,6 +23,13 @@ augment:
   # Anchors fail for seconds at a time in a tunnel (power, network): a third of the training
   # windows lose half of their anchors for 2-5 s, half of those down to one or two for 0.5-1.5 s.
   anchor_outage: {p: 0.3, steps: [20, 50], fraction: 0.5, p_few: 0.5, few_steps: [5, 15]}
+prior_uls:
+  # ULS frames whose RMS range residual exceeds 0.3 m are invalid for the models (no ULS input
+  # to ULSG / IR-ULSG there, no start from them): in the tunnel the residual tells the good ULS
+  # frames from the bad ones (val: xy error 0.18 m in its lowest quartile, 1.2 m in the top
+  # one), and 1.0 m let poor ULS into the network (val xyz over 3 seeds: ULSG 0.79 -> 0.59 m,
+  # IR-ULSG 2.92 -> 0.60 m; docs/results/README.md). The ULS baseline keeps conf/method/uls.yaml.
+  max_residual: 0.3
 model:
   length_scale: 10.0         # metres: the anchors in range span ~40 m around the drone
   prior_residual: true
