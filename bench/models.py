@@ -188,10 +188,11 @@ def write_latency(rows: list[dict], repeats: int) -> None:
     for r in rows:
         tgt = TARGET_MS[r["variant"]]
         met = ("yes" if r["best_p50"] <= tgt else "no") if r["path"] == "fast" else ""
+        uls = f"{r['uls_best_p50']:.3f}" if r["path"] == "fast" else "–"
         lines.append(
             f"| {r['geometry']} | {r['variant']} | {r['path']} | {r['steps']} | {r['ranges']:.1f} "
             f"| {r['p50']:.3f} | {r['p99']:.3f} | {r['best_p50']:.3f} | {r['best_p99']:.3f} "
-            f"| {r['uls_best_p50']:.3f} | {tgt:.0f} ms | {met} | {r['load']} |"
+            f"| {uls} | {tgt:.0f} ms | {met} | {r['load']} |"
         )
     update_section(
         "Online step latency (Localizer)",
