@@ -35,9 +35,8 @@ from nrio.training.online import ModelMethod  # noqa: E402
 BAD_DEG = 30.0
 
 
-def heading_errors(traj, seq) -> np.ndarray:
-    """[T] absolute yaw error (degrees) of a trajectory at the sequence's steps."""
-    gt = seq.gt_at_steps()
+def heading_errors(traj, gt: np.ndarray) -> np.ndarray:
+    """[T] absolute yaw error (degrees) of a trajectory against ground-truth poses [T, 7]."""
     d = quat_to_yaw(traj.poses[:, 3:7]) - quat_to_yaw(gt[:, 3:7])
     return np.degrees(np.abs(np.angle(np.exp(1j * d))))
 
@@ -54,10 +53,11 @@ def recovery(run: Path, split: str, offsets: list[float], settle: float, root: s
         err, xy, last_bad = [], [], 0.0
         for seq, traj in zip(seqs, method.estimate_many(seqs), strict=True):
             t = seq.t - seq.t[0]
-            e = heading_errors(traj, seq)
+            gt = seq.gt_at_steps()
+            e = heading_errors(traj, gt)
             late = t >= settle
             err.append(e[late])
-            xy.append(np.linalg.norm(traj.poses[late, :2] - seq.gt_at_steps()[late, :2], axis=1))
+            xy.append(np.linalg.norm(traj.poses[late, :2] - gt[late, :2], axis=1))
             bad = np.flatnonzero(e > BAD_DEG)
             last_bad = max(last_bad, float(t[bad[-1]]) if len(bad) else 0.0)
         e, d = np.concatenate(err), np.concatenate(xy)

@@ -268,12 +268,7 @@ class _FrameULS:
         self.planar, self.height = planar, height
         self.plane = anchor_plane(anchors_w)  # centre, axes, spreads, coplanar
         self.mirrored = self.plane[3] and not planar
-        if planar:
-            self.system = _LinearTags(anchors_w, tags_b[:, 2] + height)
-        else:  # in the anchors' principal frame (see `linear_init`)
-            center, R_f, _, flat = self.plane
-            a_f = (anchors_w - center) @ R_f
-            self.system = _LinearTags(a_f, np.zeros(len(tags_b)) if flat else None)
+        self.system = _LinearTags.of(anchors_w, tags_b, planar, height, self.plane)
 
     def solve(self, ranges: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, bool]:
         first = -1.0 if self.side is None else self.side
@@ -343,6 +338,16 @@ class _LinearTags:
         self.outer = (self.rows[:, :, None] * self.rows[:, None, :]).reshape(len(self.rows), -1)
         self.eye = 1e-9 * np.eye(n)
 
+    @classmethod
+    def of(cls, anchors, tags_b, planar: bool, height, plane) -> _LinearTags:
+        """The system `linear_init` solves: planar, the tags at their known heights; 6-DoF, in
+        the anchors' principal frame (``plane``: `anchor_plane`), with the out-of-plane
+        coordinate solved from the squared norm where the anchors are coplanar."""
+        if planar:
+            return cls(anchors, tags_b[:, 2] + height)
+        center, R_f, _, flat = plane
+        return cls((anchors - center) @ R_f, np.zeros(len(tags_b)) if flat else None)
+
     def __call__(self, ranges, mask):
         w = mask.astype(np.float64)
         AtA = (w @ self.outer).reshape(-1, self.n, self.n)
@@ -373,9 +378,11 @@ def linear_init(ranges, mask, anchors, tags_b, planar, height, side=-1.0, plane=
     (``plane``: `anchor_plane` of the anchors, computed when not given; ``system``: the
     `_LinearTags` of these anchors and tags, built when not given)."""
     centroid = anchors.mean(0)
+    if plane is None and not planar:
+        plane = anchor_plane(anchors)
+    if system is None:
+        system = _LinearTags.of(anchors, tags_b, planar, height, plane)
     if planar:
-        if system is None:
-            system = _LinearTags(anchors, tags_b[:, 2] + height)
         q, usable, _ = system(ranges, mask)
         w = usable.astype(np.float64)
         n = float(w.sum())
@@ -388,11 +395,8 @@ def linear_init(ranges, mask, anchors, tags_b, planar, height, side=-1.0, plane=
         xy = mq - np.exp(1j * yaw) * mt
         xy = (xy.real, xy.imag)
         return np.array([xy[0], xy[1], height, 0.0, 0.0, np.sin(yaw / 2), np.cos(yaw / 2)])
-    center, R_f, _, flat = anchor_plane(anchors) if plane is None else plane
-    if system is None:  # in the anchors' principal frame
-        a_f = (anchors - center) @ R_f
-        system = _LinearTags(a_f, np.zeros(len(tags_b)) if flat else None)
-    q_f, usable, s2 = system(ranges, mask)
+    center, R_f, _, flat = plane
+    q_f, usable, s2 = system(ranges, mask)  # in the anchors' principal frame
     if flat:
         h = side * np.sqrt(np.maximum(s2 - (q_f[:, :2] ** 2).sum(-1), 0.0))
         q_f = np.concatenate([q_f[:, :2], h[:, None]], axis=1)

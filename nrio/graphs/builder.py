@@ -120,10 +120,6 @@ class DenseGraphs:
     tag_valid: Tensor
     body_x: Tensor
 
-    @property
-    def num_items(self) -> int:
-        return self.body_x.shape[0]
-
     def to_hetero(self) -> HeteroData:
         return _hetero(self.anchor_x, self.measured, self.tag_x, self.tag_valid, self.body_x)
 

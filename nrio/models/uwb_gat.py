@@ -218,7 +218,7 @@ class UWBGraphNet(nn.Module):
         keep_t = g.tag_valid[..., None].to(x_a.dtype)  # [B,M,1]
         off_a, off_t = (keep_a - 1) * 1e30, (keep_t - 1) * 1e30
         for norms, plan in zip(self.norms, self._dense_plans(), strict=True):
-            a2t, t2b = plan["a2t"], plan["t2b"]
+            a2t, _, t2b, _ = plan["convs"]
             v_a, s_a = torch.mm(x_a, plan["anchor_t"]).view(B, M, A, hid + H).split([hid, H], -1)
             pt = torch.addmm(plan["tag_bias"], x_t, plan["tag_t"]).view(B, M, 2 * hid + 2 * H)
             msg_a, v_t, s_t, dst_a = pt.split([hid, hid, H, H], -1)
@@ -243,32 +243,19 @@ class UWBGraphNet(nn.Module):
         """`_plans` transposed for ``x @ W``, with the single-edge messages' biases folded in:
         the tag's projection carries tag -> anchor's bias, the body's the two biases every
         tag's update adds (anchor -> tag's, whose softmax may be empty, and body -> tag's)."""
-        out = []
-        for plan in self._plans():
-            if "tag_bias" not in plan:
-                a2t, t2a, t2b, b2t = plan["convs"]
-                hid = self.hidden
-                tag_bias = torch.zeros(plan["tag"].shape[0], dtype=t2a.bias.dtype)
-                body_bias = torch.zeros(plan["body"].shape[0], dtype=t2a.bias.dtype)
-                tag_bias = torch.cat([t2a.bias, tag_bias[hid:]])
-                body_bias = torch.cat([a2t.bias + b2t.bias, body_bias[hid:]])
-                plan.update(
-                    a2t=a2t,
-                    t2b=t2b,
-                    anchor_t=plan["anchor"].t(),
-                    tag_t=plan["tag"].t(),
-                    body_t=plan["body"].t(),
-                    tag_bias=tag_bias,
-                    body_bias=body_bias,
-                )
-            out.append(plan)
-        return out
-
-
-def _masked_softmax(e: Tensor, keep: Tensor, dim: int) -> Tensor:
-    """Softmax of ``e`` over ``dim`` among the entries where ``keep``; 0 elsewhere, and all 0
-    where none is kept (a node without incoming edges gets no message)."""
-    return torch.softmax(e.masked_fill(~keep, -1e30), dim=dim) * keep
+        plans = self._plans()
+        for plan in plans:
+            if "tag_t" in plan:  # cached with the plan
+                continue
+            a2t, t2a, _, b2t = plan["convs"]
+            plan.update(
+                anchor_t=plan["anchor"].t(),
+                tag_t=plan["tag"].t(),
+                body_t=plan["body"].t(),
+                tag_bias=F.pad(t2a.bias, (0, plan["tag"].shape[0] - self.hidden)),
+                body_bias=F.pad(a2t.bias + b2t.bias, (0, plan["body"].shape[0] - self.hidden)),
+            )
+        return plans
 
 
 def _run_mlp(seq: nn.Sequential, x: Tensor) -> Tensor:
