@@ -15,6 +15,7 @@ from nrio.geometry.rotations import level_with_gravity
 from nrio.models.fusion import RangingOdometry
 from nrio.training.guards import NonFiniteGuard
 from nrio.training.losses import CombinedLoss
+from nrio.training.prepare import resolve_uls
 
 
 class NRIOModule(L.LightningModule):
@@ -38,6 +39,11 @@ class NRIOModule(L.LightningModule):
         init_vel_sigma: std (m/s) of the noise on the ground-truth start velocity of a training
             window (IR variants; validation windows start at rest, like an online run).
         tbptt: truncated back-propagation length (steps; None = the whole window).
+        resolve_augmented_uls: solve the ULS prior again on the steps whose anchors or
+            measurements an augmentation dropped (`nrio.training.prepare.resolve_uls`, with the
+            options ``config["prior_uls"]``): every step for the variants that read ULS, the
+            first step (a window's possible start) for the others. Off: such steps keep the
+            prior solved from the full ranges, which the network never meets at test time.
         config: what a checkpoint must carry to rebuild the model without the run's config
             (``model``: the resolved model config, ``prior_uls``: the ULS prior's options);
             saved under ``checkpoint["nrio"]`` and read by `nrio.localizer.load_model`.
@@ -57,6 +63,7 @@ class NRIOModule(L.LightningModule):
         init_yaw_lost_prob: float = 0.0,
         init_vel_sigma: float = 0.1,
         tbptt: int | None = None,
+        resolve_augmented_uls: bool = True,
         config: dict | None = None,
     ):
         super().__init__()
@@ -72,6 +79,7 @@ class NRIOModule(L.LightningModule):
         self.init_yaw_lost_prob = init_yaw_lost_prob
         self.init_vel_sigma = init_vel_sigma
         self.tbptt = tbptt
+        self.resolve_augmented_uls = resolve_augmented_uls
         self.config = dict(config or {})
         self.nonfinite_guard = NonFiniteGuard(max_consecutive=3)
         self._val_sq: list[Tensor] = []
@@ -124,6 +132,19 @@ class NRIOModule(L.LightningModule):
             use_uls,
         )
 
+    def augmented(self, batch: dict[str, Tensor]) -> dict[str, Tensor]:
+        """The training augmentations applied to ``batch``, its ULS prior solved again where
+        they dropped ranges (``resolve_augmented_uls``)."""
+        mask = batch["mask"]
+        for aug in self.augment:
+            batch = aug(batch)
+        if self.resolve_augmented_uls and self.augment and "seq_index" in batch:
+            changed = (batch["mask"] != mask).flatten(2).any(-1)  # [B,K]
+            if not self.model.use_ls:  # only a window's start reads the prior
+                changed[:, 1:] = False
+            batch = resolve_uls(batch, changed, self.config.get("prior_uls"))
+        return batch
+
     def _forward_loss(self, batch: dict[str, Tensor], train: bool):
         state = self.initial_state(batch, train)
         out = self.model.rollout(batch, state, tbptt=self.tbptt if train else None)
@@ -132,8 +153,7 @@ class NRIOModule(L.LightningModule):
 
     # ------------------------------------------------------------------------ steps
     def training_step(self, batch: dict[str, Tensor], batch_idx: int) -> Tensor:
-        for aug in self.augment:
-            batch = aug(batch)
+        batch = self.augmented(batch)
         _, losses = self._forward_loss(batch, train=True)
         if not self.nonfinite_guard.check(losses["loss"], self.global_step):
             return None  # skipped (no backward, no optimiser step); aborts after a few in a row
