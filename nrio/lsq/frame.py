@@ -7,15 +7,27 @@ x, y, yaw at a known height, or position + rotation updated on the right by a ro
 residuals, robust losses, Newton steps for the squared residual, Nielsen damping, stopping rules
 and status flags, checked against `solve_poses` in tests/baselines/test_knn.py and
 tests/models/test_fast_paths.py.
+
+Backends. Each Levenberg-Marquardt iteration costs about 0.1 ms of numpy call overhead; with
+numba installed (``pip install numba``, or ``pip install nrio[fast]``) `FrameSolver.solve` runs
+the whole loop, and the dilution of precision and the residual check after it, in one compiled
+call (`nrio.lsq._frame_jit`) with the same iterates (results agree with numpy to rounding).
+``FrameSolver(..., backend=...)`` picks it: "auto" (the default: numba where importable, else
+numpy), "numba" (ImportError without numba) or "numpy" (the reference code below). The
+environment variable ``NRIO_FRAME_BACKEND`` (numpy | numba | auto) replaces "auto", e.g.
+``NRIO_FRAME_BACKEND=numpy`` switches the compiled path off everywhere. The first compiled
+call compiles (a few seconds) or loads numba's cache from ``nrio/lsq/__pycache__``.
 """
 
 from __future__ import annotations
 
 import math
+import os
 
 import numpy as np
 
 from nrio.geometry.poses import quat_to_yaw
+from nrio.lsq import _frame_jit
 from nrio.lsq.uls import (
     LM_DAMPING0,
     STATUS_DEGENERATE,
@@ -24,6 +36,31 @@ from nrio.lsq.uls import (
     STATUS_TOO_FEW,
     check_options,
 )
+
+BACKENDS = ("auto", "numba", "numpy")
+BACKEND_ENV = "NRIO_FRAME_BACKEND"
+
+
+def resolve_backend(backend: str = "auto") -> str:
+    """The backend, "numba" or "numpy", that ``backend`` names for a `FrameSolver`: "auto"
+    reads ``NRIO_FRAME_BACKEND`` (unset or "auto": numba where importable)."""
+    if backend not in BACKENDS:
+        raise ValueError(f"unknown FrameSolver backend {backend!r}; choose one of {BACKENDS}")
+    if backend == "auto":
+        env = os.environ.get(BACKEND_ENV, "").strip().lower() or "auto"
+        if env not in BACKENDS:
+            raise ValueError(
+                f"unknown {BACKEND_ENV}={os.environ[BACKEND_ENV]!r}; choose one of {BACKENDS}"
+            )
+        backend = env
+    if backend == "auto":
+        return "numba" if _frame_jit.AVAILABLE else "numpy"
+    if backend == "numba" and not _frame_jit.AVAILABLE:
+        raise ImportError(
+            "FrameSolver backend 'numba' needs numba: pip install numba (or the 'fast' extra, "
+            "pip install nrio[fast]), or use backend='numpy'"
+        )
+    return backend
 
 
 def _skew(v: np.ndarray) -> np.ndarray:
@@ -88,7 +125,8 @@ class FrameSolver:
 
     Planar state: x, y, yaw at ``height``; 6-DoF: position and rotation matrix, updated on the
     right by a rotation vector. Returns the pose [7], the status, the number of ranges and
-    the position dilution of precision, with the same flags as `solve_poses`.
+    the position dilution of precision, with the same flags as `solve_poses`. ``backend``:
+    "auto", "numba" or "numpy" (module docstring); ``self.backend`` is the one in use.
     """
 
     def __init__(
@@ -106,8 +144,10 @@ class FrameSolver:
         max_iters: int = 30,
         tol: float = 1e-8,
         step_tol: float = 1e-5,
+        backend: str = "auto",
     ):
         check_options(residual, robust, planar, height)
+        self.backend = resolve_backend(backend)
         self.max_residual = max_residual
         self.anchors, self.tags = anchors_w, tags_b
         self.planar, self.height = planar, height
@@ -120,6 +160,10 @@ class FrameSolver:
         if not planar:
             self._J0[:, 2, 2] = 1.0
         self._zeros = np.zeros((len(tags_b), len(anchors_w)))
+        if self.backend == "numba":  # the compiled loop's operands, float64 and contiguous
+            self._anchors64 = np.ascontiguousarray(anchors_w, dtype=np.float64)
+            self._tags64 = np.ascontiguousarray(tags_b, dtype=np.float64)
+            self._unused_R = np.eye(3)  # planar: the kernel's rotation operand, not read
 
     # state <-> pose
     def to_state(self, pose: np.ndarray):
@@ -211,6 +255,13 @@ class FrameSolver:
     def range_ssr(self, pose: np.ndarray, ranges: np.ndarray, mask: np.ndarray) -> float:
         """Sum over the valid ranges of the squared range residual ||q - a|| - d (m^2)."""
         d = np.where(mask, ranges, 0.0)
+        if self.backend == "numba":
+            x, R, height = self._kernel_state(self.to_state(pose))
+            wm = mask.reshape(-1).astype(float)
+            d = np.ascontiguousarray(d, dtype=np.float64)
+            return _frame_jit.range_ssr(
+                self._anchors64, self._tags64, d, wm, bool(self.planar), height, x, R
+            )
         r, _, _ = self._residuals(self.to_state(pose), d, jac=False, residual="range")
         return float((r * r) @ mask.reshape(-1))
 
@@ -238,8 +289,58 @@ class FrameSolver:
         st = self.to_state(init)
         if n < self.dof:
             return self.to_pose(st), STATUS_TOO_FEW, n, math.inf
-        d = np.where(mask, ranges, 0.0)
+        # float64 before squaring: float32 ranges would lose precision in d * d
+        d = np.where(mask, np.asarray(ranges, dtype=np.float64), 0.0)
         wm = mask.reshape(-1).astype(float)
+        if self.backend == "numba":
+            st, dop, ssr = self._solve_numba(st, d, wm)
+        else:
+            st = self._iterate(st, d, wm)
+            dop = self.dop(st, wm)
+            r, _, _ = self._residuals(st, d, jac=False, residual="range")
+            ssr = float((r * r) @ wm)
+        rms = math.sqrt(ssr / max(n, 1))
+        status = STATUS_OK
+        if not rms <= self.max_residual:
+            status = STATUS_INCONSISTENT
+        if not dop <= self.max_dop:
+            status = STATUS_DEGENERATE
+        return self.to_pose(st), status, n, dop
+
+    def _solve_numba(self, st, d, wm):
+        """`_iterate`, `dop` and the range residual's sum of squares, compiled."""
+        x, R, height = self._kernel_state(st)  # the kernel updates x and R in place
+        dop, ssr, _ = _frame_jit.solve_frame(
+            self._anchors64,
+            self._tags64,
+            np.ascontiguousarray(d),
+            wm,
+            bool(self.planar),
+            height,
+            self.residual == "squared",
+            _frame_jit.ROBUST_CODES[self.robust],
+            float(self.scale),
+            int(self.max_iters),
+            float(self.tol),
+            float(self.step_tol),
+            LM_DAMPING0,
+            x,
+            R,
+        )
+        return (x if self.planar else (x, R)), dop, ssr
+
+    def _kernel_state(self, st):
+        """A state as the kernels' operands (x, R, height): float64 and contiguous, the one
+        compiled signature (copies only for other inputs, e.g. from a float32 pose)."""
+        if self.planar:
+            x, R, height = st, self._unused_R, float(self.height)
+        else:
+            (x, R), height = st, 0.0
+        x = np.ascontiguousarray(x, dtype=np.float64)
+        return x, np.ascontiguousarray(R, dtype=np.float64), height
+
+    def _iterate(self, st, d, wm):
+        """The Levenberg-Marquardt loop in numpy from the state ``st`` -> the final state."""
         # Residuals and Jacobian are evaluated once per candidate and kept when it is
         # accepted: the same iterates as `solve_poses`, one evaluation per iteration.
         newton_w = wm if self.robust is None else None  # Newton steps: squared, no robust loss
@@ -281,12 +382,4 @@ class FrameSolver:
             lam = min(max(lam, 1e-12), 1e9)
             if np.abs(dx).max() < self.step_tol or (better and rel < self.tol) or lam >= 1e9:
                 break
-        dop = self.dop(st, wm)
-        r, _, _ = self._residuals(st, d, jac=False, residual="range")
-        rms = math.sqrt(float((r * r) @ wm) / max(n, 1))
-        status = STATUS_OK
-        if not rms <= self.max_residual:
-            status = STATUS_INCONSISTENT
-        if not dop <= self.max_dop:
-            status = STATUS_DEGENERATE
-        return self.to_pose(st), status, n, dop
+        return st
