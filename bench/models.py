@@ -10,7 +10,8 @@ latency: `nrio.localizer.Localizer.step` (batch 1, one thread, after 100 warm-up
     4 tags (the simulated tunnel, every tag ranging the 9 anchors nearest to the body). A
     "before" row per variant runs the previous code path (PyG modules, batched torch ULS).
     Targets: p50 <= 2 ms (UG, ULSG), <= 3 ms (IR-ULSG).
-throughput: training steps (augment + forward + loss + backward + AdamW step) on the default
+throughput: training steps (augment and the ULS prior solved again where it dropped ranges +
+    forward + loss + backward + AdamW step) on the default
     windows of ULSG / experiment=indoor (real indoor data) and IR-ULSG / experiment=tunnel
     (sim_tunnel, generated and cached on first use), two threads; time steps per second
     counted as windows x window length, and the time of one epoch of the training windows.
@@ -50,6 +51,7 @@ from _results import machine, nearest_anchors, update_section  # noqa: E402
 from nrio.config import config_dir  # noqa: E402
 from nrio.geometry.poses import tag_positions_w  # noqa: E402
 from nrio.localizer import Localizer  # noqa: E402
+from nrio.lsq.frame import resolve_backend  # noqa: E402
 from nrio.sim.generate import Simulator  # noqa: E402
 from nrio.training.prepare import step_durations  # noqa: E402
 
@@ -206,7 +208,8 @@ def write_latency(rows: list[dict], repeats: int) -> None:
         f"timings of {repeats} replays; best-of: per step the fastest replay (the cost without "
         "preemption by the other processes of this shared machine; 'met' judges it); of which "
         "ULS: the one-frame ULS solve inside those best-of steps (UG does not solve it once "
-        "running; the 'before' path's torch ULS is not split out). "
+        "running; the 'before' path's torch ULS is not split out). One-frame ULS backend: "
+        f"{resolve_backend()} (`nrio.lsq.frame`, NRIO_FRAME_BACKEND). "
         f"Machine: {machine()}.\n\n" + "\n".join(lines),
     )
 
@@ -227,8 +230,7 @@ def train_setup(overrides: list[str]):
 
 def train_batch(module, opt, batch) -> float:
     t0 = time.perf_counter()
-    for aug in module.augment:
-        batch = aug(batch)
+    batch = module.augmented(batch)  # with the ULS prior solved again where ranges were dropped
     _, losses = module._forward_loss(batch, train=True)
     opt.zero_grad(set_to_none=True)
     losses["loss"].backward()
