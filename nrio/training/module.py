@@ -63,7 +63,7 @@ class NRIOModule(L.LightningModule):
         init_yaw_lost_prob: float = 0.0,
         init_vel_sigma: float = 0.1,
         tbptt: int | None = None,
-        resolve_augmented_uls: bool = True,
+        resolve_augmented_uls: bool = False,
         config: dict | None = None,
     ):
         super().__init__()
