@@ -4,7 +4,8 @@ A run directory is one that holds ``metrics.json``, ``config.yaml`` or ``.hydra/
 (``nrio-train`` and ``nrio-eval`` write them; a multirun directory holds one per job). Runs are
 grouped by scene (the ``experiment`` override, else the ``data`` override, else Hydra's
 ``experiment`` choice) and variant (the model's name plus the run's command-line overrides other
-than ``seed``, ``model``, ``experiment``, ``hydra...`` and those that all runs share); each
+than ``seed``, ``model``, ``experiment``, ``ckpt_path`` (a resumed run), ``hydra...`` and those
+that all runs share); each
 group's figures are the mean and sample standard deviation over its runs (seeds). The baselines
 evaluated in every run (``uls``, ``uls_calib``, ...) are rows too: runs that give them identical
 figures (same data, deterministic method) count once.
@@ -33,7 +34,7 @@ from nrio.evaluation.conditions import CONDITIONS, read_errors_csv
 from nrio.evaluation.tum import read_tum
 
 RUN_MARKERS = ("metrics.json", "config.yaml", ".hydra/config.yaml")
-GROUPING_EXCLUDED = {"seed", "model", "experiment"}
+GROUPING_EXCLUDED = {"seed", "model", "experiment", "ckpt_path"}  # a resumed run: same variant
 BASELINE_ORDER = ("uls", "uls_calib", "uls_knn", "eskf")
 METRIC_TITLES = {
     "ape_xy_rmse": "xy",

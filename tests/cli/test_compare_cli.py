@@ -105,6 +105,16 @@ def test_find_and_read_runs(multirun):
     assert read_run(multirun / "experiment=tunnel,model=ug,seed=2").status == "missing"
 
 
+def test_a_resumed_run_stays_in_its_variant(multirun):
+    run_dir = multirun / "experiment=tunnel,model=ug,seed=1"
+    overrides = yaml.safe_load((run_dir / ".hydra" / "overrides.yaml").read_text())
+    resumed = [*overrides, "ckpt_path=/somewhere/last.ckpt"]
+    (run_dir / ".hydra" / "overrides.yaml").write_text(yaml.safe_dump(resumed))
+    assert read_run(run_dir).variant == "ug"
+    (run_dir / ".hydra" / "overrides.yaml").write_text(yaml.safe_dump([*overrides, "lr=1"]))
+    assert read_run(run_dir).variant != "ug"  # other overrides still make a variant
+
+
 def test_compare_numbers_failed_rows_and_plots(multirun, tmp_path):
     out = tmp_path / "out"
     rep = compare([multirun], out)
