@@ -84,6 +84,8 @@ def resolve_uls(batch: dict[str, Tensor], frames: Tensor, uls: dict | None = Non
     if not bool(frames.any()):
         return batch
     out = dict(batch)
+    batch = {k: v.cpu() for k, v in batch.items()}  # solve_poses runs on the CPU
+    frames = frames.cpu()
     pos, R, valid = (batch[k].clone() for k in ("uls_pos_w", "uls_R_w", "uls_valid"))
     groups: dict[tuple, list[int]] = {}  # one installation (anchors, tags, side): one call
     for i in torch.nonzero(frames.any(-1))[:, 0].tolist():
@@ -117,7 +119,8 @@ def resolve_uls(batch: dict[str, Tensor], frames: Tensor, uls: dict | None = Non
         pos[b, k] = res.poses[:, :3].to(pos.dtype)
         R[b, k] = roma.unitquat_to_rotmat(res.poses[:, 3:]).to(R.dtype)
         valid[b, k] = res.valid
-    out.update(uls_pos_w=pos, uls_R_w=R, uls_valid=valid)
+    device = out["uls_pos_w"].device
+    out.update(uls_pos_w=pos.to(device), uls_R_w=R.to(device), uls_valid=valid.to(device))
     return out
 
 
