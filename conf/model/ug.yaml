@@ -7,6 +7,7 @@ name: ug
 use_ls: false          # ULSG: add the ULS x, y in N to the body node
 ls_rotation: false     # with use_ls: also the ULS orientation in N (not in the paper)
 prior_residual: false  # add (range predicted from the prior - measured range) to anchor nodes
+prior_gradient: false  # add the Gauss-Newton gradient rows at the prior (residual x Jacobian)
 length_scale: 1.0      # metres per network length unit (set per scene by the experiment)
 residual_scale: 0.1    # metres per unit of the residual-like inputs
 graph_layout: auto     # dense | sparse | auto: how step graphs reach the GAT (speed only; fusion.py)

@@ -59,6 +59,13 @@ class RangingOdometry(nn.Module):
     prior_residual: add to each anchor node the measured range minus the one predicted from
         the prior, and the unit vector from the anchor to the prior's tag position (inputs the
         paper's network has to derive itself; off in the paper-faithful configs).
+    prior_gradient: add to each anchor node the rows of the Gauss-Newton gradient at the prior:
+        the range residual times the range's Jacobian in position (the anchor-to-tag unit
+        vector u, in N) and in the body-frame rotation (t x R^T u / |t|, t the tag's lever
+        arm), 6 numbers in residual units. An attention-weighted sum of them is a weighted
+        J^T r, so a correction of the heading is a linear function of what the graph pools;
+        from ``prior_residual``'s inputs the network would have to learn the cross product
+        of the rotated lever arm with u itself.
     length_scale: metres per unit of the networks' length inputs and outputs (≈ the scene's
         radius), so that indoor and tunnel inputs have similar magnitudes.
     residual_scale: metres per unit of the small error-like inputs (range residuals at the
@@ -88,6 +95,7 @@ class RangingOdometry(nn.Module):
         use_ls: bool = False,
         ls_rotation: bool = False,
         prior_residual: bool = False,
+        prior_gradient: bool = False,
         length_scale: float = 1.0,
         residual_scale: float = 0.1,
         velocity_gain: float = 0.2,
@@ -101,6 +109,7 @@ class RangingOdometry(nn.Module):
         self.use_ls = use_ls
         self.ls_rotation = ls_rotation and use_ls
         self.prior_residual = prior_residual
+        self.prior_gradient = prior_gradient
         self.length_scale = float(length_scale)
         self.residual_scale = float(residual_scale)
         if inertial is not None and not isinstance(inertial, nn.Module):
@@ -109,7 +118,9 @@ class RangingOdometry(nn.Module):
         feat_dim = inertial.feat_dim if inertial is not None else 0
         body_dim = POSE_DIM + (5 if use_ls else 0) + (6 if self.ls_rotation else 0) + feat_dim
         self.graph_net = graph_net(
-            anchor_dim=ANCHOR_DIM + 4 * int(prior_residual), tag_dim=TAG_DIM, body_dim=body_dim
+            anchor_dim=ANCHOR_DIM + 4 * int(prior_residual) + 6 * int(prior_gradient),
+            tag_dim=TAG_DIM,
+            body_dim=body_dim,
         )
         self.max_speed, self.max_accel_bias = float(max_speed), float(max_accel_bias)
         if graph_layout not in GRAPH_BUILDERS:
@@ -203,15 +214,8 @@ class RangingOdometry(nn.Module):
                 body.append(rotmat_to_6d(rotations_w_to_n(x["uls_R_w"], Rn)) * valid)
         body += feats
         extra = None
-        if self.prior_residual:
-            # What one Gauss-Newton step would use: the range residual at the prior and the
-            # unit vector from the anchor to the prior's tag position, per measurement.
-            tags_n = (R_n[:, None] @ x["tags_b"][..., None])[..., 0] + p_n[:, None]  # [B,M,3]
-            diff = tags_n[:, :, None] - anchors_n[:, None]  # [B,M,A,3]
-            pred = diff.norm(dim=-1).clamp_min(1e-6)  # [B,M,A]
-            resid = ((x["ranges"] - pred) * x["mask"]).clamp(-1.0, 1.0)[..., None]
-            resid = resid / self.residual_scale
-            extra = torch.cat([resid, diff / pred[..., None]], dim=-1)
+        if self.prior_residual or self.prior_gradient:
+            extra = torch.cat(self._prior_features(x, p_n, R_n, anchors_n), dim=-1)
         graph = GRAPH_BUILDERS[self.graph_layout](
             anchors_n / s,
             x["ranges"] / s,
@@ -253,6 +257,27 @@ class RangingOdometry(nn.Module):
             R_n=rotations_w_to_n(R_new_w, Rn),
         )
         return new_state, outputs
+
+    def _prior_features(
+        self, x: dict[str, Tensor], p_n: Tensor, R_n: Tensor, anchors_n: Tensor
+    ) -> list[Tensor]:
+        """Per-measurement [B,M,A,*] inputs of a Gauss-Newton step at the prior (in N)."""
+        tags_b = x["tags_b"]
+        tags_n = (R_n[:, None] @ tags_b[..., None])[..., 0] + p_n[:, None]  # [B,M,3]
+        diff = tags_n[:, :, None] - anchors_n[:, None]  # [B,M,A,3]
+        pred = diff.norm(dim=-1).clamp_min(1e-6)  # [B,M,A]
+        resid = ((x["ranges"] - pred) * x["mask"]).clamp(-1.0, 1.0)[..., None]
+        resid = resid / self.residual_scale
+        u = diff / pred[..., None]  # d range / d tag position
+        feats = [resid, u] if self.prior_residual else []
+        if self.prior_gradient:
+            # d range / d body-frame rotation vector: t x (R^T u), per unit of lever arm
+            u_b = (u[..., None, :] @ R_n[:, None, None])[..., 0, :]  # R^T u, [B,M,A,3]
+            t = tags_b[:, :, None].expand_as(u_b)
+            lever = tags_b.norm(dim=-1).clamp_min(1e-3)[..., None, None]  # [B,M,1,1]
+            j_rot = torch.linalg.cross(t, u_b) / lever
+            feats += [resid * u, resid * j_rot]
+        return feats
 
     @staticmethod
     def mean_specific_force(imu: Tensor, imu_mask: Tensor) -> Tensor:
