@@ -28,6 +28,8 @@ windows:                 # the datamodule (datamodules.WindowDataModule)
   num_workers: 0
 prior_uls:               # the least-squares prior of ULSG (nrio.lsq.uls.solve_poses)
   residual: squared
+  # also: max_residual, max_dop, min_anchors (frames flagged invalid give no ULS input),
+  # side, robust, robust_scale: the options of solve_poses
 module:                  # nrio.training.module.NRIOModule
   init_pos_sigma: 0.05   # m, noise on the ground-truth start of a training window
   init_yaw_sigma_deg: 3.0

@@ -34,6 +34,7 @@ from nrio.lsq.uls import (
     STATUS_INCONSISTENT,
     STATUS_OK,
     STATUS_TOO_FEW,
+    check_min_anchors,
     check_options,
 )
 
@@ -141,14 +142,16 @@ class FrameSolver:
         robust_scale: float,
         max_dop: float,
         max_residual: float = 1.0,
+        min_anchors: int = 0,
         max_iters: int = 30,
         tol: float = 1e-8,
         step_tol: float = 1e-5,
         backend: str = "auto",
     ):
         check_options(residual, robust, planar, height)
+        check_min_anchors(min_anchors)
         self.backend = resolve_backend(backend)
-        self.max_residual = max_residual
+        self.max_residual, self.min_anchors = max_residual, min_anchors
         self.anchors, self.tags = anchors_w, tags_b
         self.planar, self.height = planar, height
         self.residual, self.robust, self.scale = residual, robust, robust_scale
@@ -305,6 +308,8 @@ class FrameSolver:
             status = STATUS_INCONSISTENT
         if not dop <= self.max_dop:
             status = STATUS_DEGENERATE
+        if int(mask.any(0).sum()) < self.min_anchors:
+            status = STATUS_TOO_FEW
         return self.to_pose(st), status, n, dop
 
     def _solve_numba(self, st, d, wm):

@@ -96,6 +96,12 @@ def check_options(residual: str, robust: str | None, planar: bool, height: float
         raise ValueError("planar solving needs the body height")
 
 
+def check_min_anchors(min_anchors) -> None:
+    """Raise ValueError, naming the option, unless ``min_anchors`` is an integer >= 0."""
+    if isinstance(min_anchors, bool) or not isinstance(min_anchors, int) or min_anchors < 0:
+        raise ValueError(f"min_anchors must be an integer >= 0, not {min_anchors!r}")
+
+
 # ------------------------------------------------------------------------- parameterisation
 class _Pose6:
     """State: position p [T,3] and rotation R [T,3,3]; update [dp, dtheta] (right perturbation)."""
@@ -560,6 +566,7 @@ def solve_poses(
     step_tol: float = 1e-5,
     max_dop: float = 100.0,
     max_residual: float = 1.0,
+    min_anchors: int = 0,
     side: float | None = None,
     mirror_threshold: float = MIRROR_THRESHOLD,
     mirror_tol: float = MIRROR_TOL,
@@ -584,6 +591,10 @@ def solve_poses(
         max_dop: frames whose dilution of precision exceeds this are flagged degenerate.
         max_residual: frames whose RMS range residual ||q - a|| - d (m) at the solution exceeds
             this are flagged inconsistent (a diverged solve or gross outliers).
+        min_anchors: frames whose ranges reach fewer distinct anchors than this are flagged
+            too few (0: only the count of ranges against the unknowns is checked). With one or
+            two anchors left the four tags still give enough ranges, and a fit of low residual,
+            for a pose that can be metres off.
         side: for coplanar anchors (6-DoF), a prior on the side of their plane the body is on:
             -1 below (the plane's normal points up in W), +1 above, None unknown. Each frame is
             solved from both sides; when the ranges fit both mirror images equally well (see
@@ -598,6 +609,7 @@ def solve_poses(
             on ranges of tens of metres.
     """
     check_options(residual, robust, planar, height)
+    check_min_anchors(min_anchors)
     if side not in (None, -1, 1, -1.0, 1.0):
         raise ValueError(f"side must be null, -1 or +1, not {side!r}")
     ranges, anchors, tags_b = (x.to(dtype) for x in (ranges, anchors_w, tags_b))
@@ -652,6 +664,7 @@ def solve_poses(
     status[~(rms <= max_residual)] = STATUS_INCONSISTENT
     status[~(dop <= max_dop)] = STATUS_DEGENERATE
     status[n_ranges < P] = STATUS_TOO_FEW
+    status[mask.any(1).sum(-1) < min_anchors] = STATUS_TOO_FEW
     return LSResult(state.poses(), status, n_ranges, cost_out, dop, it)
 
 

@@ -13,6 +13,7 @@ from scipy.spatial.transform import Rotation
 from nrio.baselines.uls import ULS, ULSCalib
 from nrio.data.synthetic import make_sequence
 from nrio.geometry.poses import quat_to_yaw, tag_positions_w
+from nrio.lsq.frame import FrameSolver
 from nrio.lsq.reference import solve_frame_scipy
 from nrio.lsq.uls import (
     STATUS_DEGENERATE,
@@ -137,6 +138,53 @@ def test_too_few_ranges_are_flagged_and_finite():
     assert res.num_ranges[3] == 6
     assert torch.isfinite(res.poses).all()
     assert (res.status[[0, 1, 5, 6]] == STATUS_OK).all()
+
+
+def test_min_anchors_flags_frames_that_reach_few_anchors():
+    seq = make_sequence(T=6, planar=False)
+    A = seq.mask.shape[2]
+    mask = seq.mask.copy()
+    mask[2, :, 3:] = False  # every tag still ranges anchors 0-2: 3 anchors, enough ranges
+    seq = dataclasses.replace(seq, mask=mask)
+    assert _solve(seq).status[2] == STATUS_OK
+    res = _solve(seq, min_anchors=4)
+    assert res.status[2] == STATUS_TOO_FEW and (res.status[[0, 1, 3, 4, 5]] == STATUS_OK).all()
+    assert (_solve(seq, min_anchors=A + 1).status == STATUS_TOO_FEW).all()
+    # the one-frame solver of the Localizer flags the same frames
+    solver = FrameSolver(
+        seq.anchors_w,
+        seq.tags_b,
+        planar=False,
+        height=None,
+        residual="squared",
+        robust=None,
+        robust_scale=0.1,
+        max_dop=100.0,
+        min_anchors=4,
+    )
+    init = res.poses.numpy()
+    for k in range(6):
+        status = solver.solve(seq.ranges[k], mask[k], init[k])[1]
+        assert status == res.status[k]
+
+
+@pytest.mark.parametrize("bad", [-1, 2.5, "3", True])
+def test_min_anchors_must_be_a_count(bad):
+    seq = make_sequence(T=2, planar=False)
+    with pytest.raises(ValueError, match="min_anchors"):
+        _solve(seq, min_anchors=bad)
+    with pytest.raises(ValueError, match="min_anchors"):
+        FrameSolver(
+            seq.anchors_w,
+            seq.tags_b,
+            planar=False,
+            height=None,
+            residual="squared",
+            robust=None,
+            robust_scale=0.1,
+            max_dop=100.0,
+            min_anchors=bad,
+        )
 
 
 def test_colinear_anchors_are_degenerate():
