@@ -140,6 +140,12 @@ def test_too_few_ranges_are_flagged_and_finite():
     assert (res.status[[0, 1, 5, 6]] == STATUS_OK).all()
 
 
+def _frame_solver(seq, **kw):
+    """The one-frame solver of the Localizer for a 6-DoF sequence (squared residual)."""
+    kw = {"residual": "squared", "robust": None, "robust_scale": 0.1, "max_dop": 100.0, **kw}
+    return FrameSolver(seq.anchors_w, seq.tags_b, planar=False, height=None, **kw)
+
+
 def test_min_anchors_flags_frames_that_reach_few_anchors():
     seq = make_sequence(T=6, planar=False)
     A = seq.mask.shape[2]
@@ -151,17 +157,7 @@ def test_min_anchors_flags_frames_that_reach_few_anchors():
     assert res.status[2] == STATUS_TOO_FEW and (res.status[[0, 1, 3, 4, 5]] == STATUS_OK).all()
     assert (_solve(seq, min_anchors=A + 1).status == STATUS_TOO_FEW).all()
     # the one-frame solver of the Localizer flags the same frames
-    solver = FrameSolver(
-        seq.anchors_w,
-        seq.tags_b,
-        planar=False,
-        height=None,
-        residual="squared",
-        robust=None,
-        robust_scale=0.1,
-        max_dop=100.0,
-        min_anchors=4,
-    )
+    solver = _frame_solver(seq, min_anchors=4)
     init = res.poses.numpy()
     for k in range(6):
         status = solver.solve(seq.ranges[k], mask[k], init[k])[1]
@@ -174,17 +170,7 @@ def test_min_anchors_must_be_a_count(bad):
     with pytest.raises(ValueError, match="min_anchors"):
         _solve(seq, min_anchors=bad)
     with pytest.raises(ValueError, match="min_anchors"):
-        FrameSolver(
-            seq.anchors_w,
-            seq.tags_b,
-            planar=False,
-            height=None,
-            residual="squared",
-            robust=None,
-            robust_scale=0.1,
-            max_dop=100.0,
-            min_anchors=bad,
-        )
+        _frame_solver(seq, min_anchors=bad)
 
 
 def test_colinear_anchors_are_degenerate():
@@ -286,16 +272,7 @@ def test_ranges_no_pose_explains_are_flagged_inconsistent():
     seq = dataclasses.replace(seq, ranges=ranges)
     res = _solve(seq, residual="range")
     assert res.status[2] == STATUS_INCONSISTENT and (res.status[[0, 1, 3]] == STATUS_OK).all()
-    solver = FrameSolver(
-        seq.anchors_w,
-        seq.tags_b,
-        planar=False,
-        height=None,
-        residual="range",
-        robust=None,
-        robust_scale=0.1,
-        max_dop=100.0,
-    )
+    solver = _frame_solver(seq, residual="range")
     assert solver.solve(seq.ranges[2], seq.mask[2], seq.gt[2])[1] == STATUS_INCONSISTENT
     assert solver.solve(seq.ranges[1], seq.mask[1], seq.gt[1])[1] == STATUS_OK
 
