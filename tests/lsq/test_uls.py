@@ -263,7 +263,6 @@ def test_moment_path_equals_anchor_by_anchor(planar):
 
 
 def test_ranges_no_pose_explains_are_flagged_inconsistent():
-    from nrio.lsq.frame import FrameSolver
     from nrio.lsq.uls import STATUS_INCONSISTENT
 
     seq = make_sequence(T=6, planar=False)
