@@ -32,6 +32,7 @@ from nrio.geometry.rotations import level_with_gravity, rotmat_to_6d, yaw_of, ya
 from nrio.graphs.builder import build_dense_graphs, build_graphs, build_graphs_auto
 
 GRAPH_BUILDERS = {"auto": build_graphs_auto, "dense": build_dense_graphs, "sparse": build_graphs}
+ROTATION_CORRECTIONS = ("graph", "none")
 
 STEP_INPUTS = ("n_center", "n_rot", "ranges", "mask", "uls_pos_w", "uls_valid", "uls_R_w")
 IMU_INPUTS = ("imu", "imu_dt", "imu_mask", "step_dt")
@@ -78,6 +79,11 @@ class RangingOdometry(nn.Module):
     max_speed, max_accel_bias: physical bounds (m/s, m/s^2 per axis) on the carried velocity
         and bias (IR variants): a wrong graph correction fed back through the gains can
         otherwise grow the state without bound (seen once in the tunnel: a 1e11 m estimate).
+    rotation_correction: ``graph`` (the paper's) applies the graph's rotation output to the
+        prior's orientation; ``none`` ignores it, so that the orientation is the prior's alone
+        (the IR's integrated gyro): an ablation for the IR variants, whose heading the graph's
+        rotation corrections can drift away (docs/results/README.md). It may be switched on a
+        trained model (``model.rotation_correction = "none"``, `bench/recovery.py`).
     graph_layout: how a step's graphs reach the graph network: ``dense`` (padded tensors,
         `nrio.graphs.builder.DenseGraphs`: masked softmaxes, no scatter), ``sparse``
         (`torch_geometric` `HeteroData`) or ``auto`` (default: dense where at least half of the
@@ -103,6 +109,7 @@ class RangingOdometry(nn.Module):
         max_speed: float = 20.0,
         max_accel_bias: float = 1.0,
         graph_layout: str = "auto",
+        rotation_correction: str = "graph",
     ):
         super().__init__()
         self.name = name
@@ -127,6 +134,7 @@ class RangingOdometry(nn.Module):
             choices = sorted(GRAPH_BUILDERS)
             raise ValueError(f"graph_layout must be one of {choices}, not {graph_layout!r}")
         self.graph_layout = graph_layout
+        self.rotation_correction = rotation_correction
         if inertial is not None:
             self.velocity_gain_logit = nn.Parameter(_logit(velocity_gain).expand(3).clone())
             self.bias_gain_logit = nn.Parameter(_logit(bias_gain).expand(3).clone())
@@ -134,6 +142,24 @@ class RangingOdometry(nn.Module):
     @property
     def uses_imu(self) -> bool:
         return self.inertial is not None
+
+    @property
+    def rotation_correction(self) -> str:
+        """``graph`` or ``none``: whether the graph's rotation output is applied (see above)."""
+        return self._rotation_correction
+
+    @rotation_correction.setter
+    def rotation_correction(self, value: str) -> None:
+        if value not in ROTATION_CORRECTIONS:
+            raise ValueError(
+                f"rotation_correction must be one of {ROTATION_CORRECTIONS}, not {value!r}"
+            )
+        if value == "none" and not self.uses_imu:
+            raise ValueError(
+                f"model {self.name}: rotation_correction='none' needs an IMU variant (ir_ug, "
+                "ir_ulsg); without the IR's gyro the orientation would never change"
+            )
+        self._rotation_correction = value
 
     @property
     def step_inputs(self) -> tuple[str, ...]:
@@ -228,7 +254,8 @@ class RangingOdometry(nn.Module):
         out = self.graph_net(graph)  # [B,6]
         has = x["mask"].flatten(1).any(-1)[:, None]  # steps without ranges keep their prior
         p_new_n = p_n + torch.where(has, out[:, :3] * s, torch.zeros_like(p_n))
-        dR = roma.rotvec_to_rotmat(torch.where(has, out[:, 3:], torch.zeros_like(p_n)))
+        turn = has if self._rotation_correction == "graph" else torch.zeros_like(has)
+        dR = roma.rotvec_to_rotmat(torch.where(turn, out[:, 3:], torch.zeros_like(p_n)))
         R_new_n = R_n @ dR
         p_new_w = points_n_to_w(p_new_n, c, Rn)
         R_new_w = Rn @ R_new_n

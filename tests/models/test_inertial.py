@@ -157,3 +157,38 @@ def test_carried_velocity_and_bias_stay_bounded(flight):
         state, _ = model.step(state, x)
     assert state["v"].norm() <= model.max_speed + 1e-9
     assert state["b"].abs().max() <= model.max_accel_bias + 1e-12
+
+
+def test_rotation_correction_none_keeps_the_ir_orientation(flight):
+    """``rotation_correction="none"``: the graph still moves the position, the orientation is
+    the IR's prior (the previous orientation turned by the integrated gyro) alone."""
+    _, prep = flight
+    model = _ir_model(True).double()
+    torch.nn.init.normal_(model.graph_net.head[-1].weight, std=0.1)
+    x = {k: prep[k][10:11] for k in model.step_inputs}
+    x.update({k: prep[k][None] for k in ("anchors_w", "tags_b", "tag_valid", "planar", "height")})
+    state = model.initial_state(prep["gt_p_w"][9:10], prep["gt_R_w"][9:10], prep["gt_v_w"][9:10])
+    _, with_graph = model.step(state, x)
+    model.rotation_correction = "none"
+    _, without = model.step(state, x)
+    ir = model.inertial(
+        x["imu"],
+        x["imu_dt"],
+        x["imu_mask"],
+        state["R"],
+        state["v"],
+        x["step_dt"],
+        state["h"],
+        state["b"],
+    )
+    torch.testing.assert_close(without["R_w"], ir["delta_R"] @ state["R"])
+    assert not torch.allclose(with_graph["R_w"], without["R_w"])  # the graph does turn it
+    torch.testing.assert_close(without["p_w"], with_graph["p_w"])  # same position correction
+
+
+def test_rotation_correction_is_checked():
+    with pytest.raises(ValueError, match="rotation_correction must be one of"):
+        _ir_model().rotation_correction = "yaw"
+    net = functools.partial(UWBGraphNet, hidden=16, heads=2, layers=2)
+    with pytest.raises(ValueError, match="needs an IMU variant"):
+        RangingOdometry(net, name="ug", rotation_correction="none")
