@@ -14,8 +14,9 @@ windows:
   val_window: 300    # 30 s validation windows (batched)
 trainer:
   # 20 epochs (was 10): at 10 the train loss was still falling and the val error moved by 2x
-  # between the last epochs (IR-ULSG seed 0, ls_rotation off, a99b079: val xy 0.27 / 0.56 / 0.69 / 0.29 m at
-  # epochs 7-10); outdoors 10 -> 30 epochs took IR-ULSG's val xyz from 0.248 to 0.180 m.
+  # between the last epochs (IR-ULSG seed 0, ls_rotation off, a99b079: val xy 0.27 / 0.56 /
+  # 0.69 / 0.29 m at epochs 7-10); outdoors 10 -> 30 epochs took IR-ULSG's val xyz from 0.248
+  # to 0.180 m. Sweep at 20 epochs: README, docs/results/tunnel_ep20/.
   max_epochs: 20
 module:
   init_pos_sigma: 0.5        # m: start windows off the truth, as a ULS start is

@@ -290,7 +290,7 @@ class FrameSolver:
         """One frame: ranges, mask [M, A], initial pose [7] -> (pose [7], status, n, dop)."""
         n = int(mask.sum())
         st = self.to_state(init)
-        if n < self.dof:
+        if n < self.dof or int(mask.any(0).sum()) < self.min_anchors:  # nothing to solve
             return self.to_pose(st), STATUS_TOO_FEW, n, math.inf
         # float64 before squaring: float32 ranges would lose precision in d * d
         d = np.where(mask, np.asarray(ranges, dtype=np.float64), 0.0)
@@ -308,8 +308,6 @@ class FrameSolver:
             status = STATUS_INCONSISTENT
         if not dop <= self.max_dop:
             status = STATUS_DEGENERATE
-        if int(mask.any(0).sum()) < self.min_anchors:
-            status = STATUS_TOO_FEW
         return self.to_pose(st), status, n, dop
 
     def _solve_numba(self, st, d, wm):
