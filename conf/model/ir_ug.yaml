@@ -9,3 +9,8 @@ velocity_gain: 0.2   # initial gain of the velocity correction (learned; see fus
 bias_gain: 0.02      # initial gain of the accelerometer-bias correction (learned)
 max_speed: 20.0      # m/s, bound on the carried velocity
 max_accel_bias: 1.0  # m/s^2 per axis, bound on the carried accelerometer bias
+# rotation_correction=ranging: each step turns the yaw by heading_gain x the Gauss-Newton yaw
+# step of the range residuals through the tags' lever arms (fusion.py)
+heading_gain: 0.05      # fraction of the per-frame yaw step applied per step
+heading_huber: 0.3      # m, range residuals beyond it are down-weighted
+max_heading_step: 0.02  # rad, bound on one step's turn

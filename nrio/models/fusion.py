@@ -32,7 +32,7 @@ from nrio.geometry.rotations import level_with_gravity, rotmat_to_6d, yaw_of, ya
 from nrio.graphs.builder import build_dense_graphs, build_graphs, build_graphs_auto
 
 GRAPH_BUILDERS = {"auto": build_graphs_auto, "dense": build_dense_graphs, "sparse": build_graphs}
-ROTATION_CORRECTIONS = ("graph", "none")
+ROTATION_CORRECTIONS = ("graph", "none", "ranging")
 
 STEP_INPUTS = ("n_center", "n_rot", "ranges", "mask", "uls_pos_w", "uls_valid", "uls_R_w")
 IMU_INPUTS = ("imu", "imu_dt", "imu_mask", "step_dt")
@@ -84,6 +84,15 @@ class RangingOdometry(nn.Module):
         (the IR's integrated gyro): an ablation for the IR variants, whose heading the graph's
         rotation corrections can drift away (docs/results/README.md). It may be switched on a
         trained model (``model.rotation_correction = "none"``, `bench/recovery.py`).
+        ``ranging`` (IR variants) ignores it too and turns the yaw instead by a fraction
+        ``heading_gain`` of the per-frame Gauss-Newton yaw step of the range residuals at
+        the new position, through the tags' lever arms (Huber-weighted, `_ranging_yaw_step`):
+        one frame's lever arms of decimetres give a noisy heading, the gyro carries it
+        between frames, and the small gain averages the frames the way a Kalman filter
+        with a steady gain does. It needs no training and may be switched on a trained model.
+    heading_gain: fraction of the per-frame yaw step applied per step (``ranging``).
+    heading_huber: metres; range residuals beyond it are down-weighted (NLOS, multipath).
+    max_heading_step: bound (rad) on one step's ``ranging`` turn.
     graph_layout: how a step's graphs reach the graph network: ``dense`` (padded tensors,
         `nrio.graphs.builder.DenseGraphs`: masked softmaxes, no scatter), ``sparse``
         (`torch_geometric` `HeteroData`) or ``auto`` (default: dense where at least half of the
@@ -110,6 +119,9 @@ class RangingOdometry(nn.Module):
         max_accel_bias: float = 1.0,
         graph_layout: str = "auto",
         rotation_correction: str = "graph",
+        heading_gain: float = 0.05,
+        heading_huber: float = 0.3,
+        max_heading_step: float = 0.02,
     ):
         super().__init__()
         self.name = name
@@ -135,6 +147,10 @@ class RangingOdometry(nn.Module):
             raise ValueError(f"graph_layout must be one of {choices}, not {graph_layout!r}")
         self.graph_layout = graph_layout
         self.rotation_correction = rotation_correction
+        if not 0 < heading_gain <= 1:
+            raise ValueError(f"heading_gain must be in (0, 1], not {heading_gain!r}")
+        self.heading_gain, self.heading_huber = float(heading_gain), float(heading_huber)
+        self.max_heading_step = float(max_heading_step)
         if inertial is not None:
             self.velocity_gain_logit = nn.Parameter(_logit(velocity_gain).expand(3).clone())
             self.bias_gain_logit = nn.Parameter(_logit(bias_gain).expand(3).clone())
@@ -145,7 +161,7 @@ class RangingOdometry(nn.Module):
 
     @property
     def rotation_correction(self) -> str:
-        """``graph`` or ``none``: whether the graph's rotation output is applied (see above)."""
+        """``graph``, ``none`` or ``ranging``: what corrects the prior's orientation."""
         return self._rotation_correction
 
     @rotation_correction.setter
@@ -154,10 +170,10 @@ class RangingOdometry(nn.Module):
             raise ValueError(
                 f"rotation_correction must be one of {ROTATION_CORRECTIONS}, not {value!r}"
             )
-        if value == "none" and not self.uses_imu:
+        if value in ("none", "ranging") and not self.uses_imu:
             raise ValueError(
-                f"model {self.name}: rotation_correction='none' needs an IMU variant (ir_ug, "
-                "ir_ulsg); without the IR's gyro the orientation would never change"
+                f"model {self.name}: rotation_correction={value!r} needs an IMU variant (ir_ug, "
+                "ir_ulsg): without the IR's gyro the orientation has nothing to carry it"
             )
         self._rotation_correction = value
 
@@ -264,6 +280,8 @@ class RangingOdometry(nn.Module):
         p_new_w = torch.where(
             planar, torch.cat([p_new_w[:, :2], x["height"][:, None]], dim=-1), p_new_w
         )
+        if self._rotation_correction == "ranging":
+            R_new_w = yaw_rotmat(self._ranging_yaw_step(x, p_new_w, R_new_w)) @ R_new_w
         R_new_w = torch.where(planar[..., None], yaw_rotmat(yaw_of(R_new_w)), R_new_w)
         new_state = {"p": p_new_w, "R": R_new_w}
         if self.uses_imu:
@@ -284,6 +302,31 @@ class RangingOdometry(nn.Module):
             R_n=rotations_w_to_n(R_new_w, Rn),
         )
         return new_state, outputs
+
+    def _ranging_yaw_step(self, x: dict[str, Tensor], p_w: Tensor, R_w: Tensor) -> Tensor:
+        """[B] the ``ranging`` turn (rad about W's z) at the pose (p_w, R_w).
+
+        One damped Gauss-Newton step in yaw alone: the residuals r of the measured ranges
+        against those of the tags at the pose, their derivatives J = u . (z x R t) in yaw (u
+        the anchor-to-tag unit vector, t the lever arm), Huber weights w, and the step
+        ``heading_gain * sum(w J r) / sum(w J^2)``, bounded by ``max_heading_step``. A frame
+        whose lever arms see no yaw (sum w J^2 ~ 0) does not turn.
+        """
+        arm_w = (R_w[:, None] @ x["tags_b"][..., None])[..., 0]  # [B,M,3]
+        diff = (arm_w + p_w[:, None])[:, :, None] - x["anchors_w"][:, None]  # [B,M,A,3]
+        pred = diff.norm(dim=-1).clamp_min(1e-6)
+        u = diff / pred[..., None]
+        d_arm = torch.stack([-arm_w[..., 1], arm_w[..., 0]], dim=-1)  # z x (R t), xy [B,M,2]
+        J = (u[..., :2] * d_arm[:, :, None]).sum(-1)  # [B,M,A]
+        m = (x["mask"] & x["tag_valid"][..., None]).to(p_w.dtype)
+        r = (x["ranges"] - pred) * m
+        w = m * (self.heading_huber / r.abs().clamp_min(self.heading_huber))
+        info = (w * J * J).flatten(1).sum(-1)
+        grad = (w * J * r).flatten(1).sum(-1)
+        step = self.heading_gain * grad / info.clamp_min(1e-9)
+        step = torch.where(info > 1e-6, step, torch.zeros_like(step))
+        bound = self.max_heading_step
+        return step.clamp(-bound, bound)
 
     def _prior_features(
         self, x: dict[str, Tensor], p_n: Tensor, R_n: Tensor, anchors_n: Tensor

@@ -4,6 +4,7 @@ of variable sample counts, gradients through a window, clear errors without an I
 from __future__ import annotations
 
 import functools
+import math
 
 import numpy as np
 import pytest
@@ -11,6 +12,7 @@ import roma
 import torch
 
 from nrio.data.synthetic import make_sequence
+from nrio.geometry.rotations import yaw_of, yaw_rotmat
 from nrio.models.fusion import RangingOdometry
 from nrio.models.inertial import InertialNet
 from nrio.models.uwb_gat import UWBGraphNet
@@ -192,3 +194,120 @@ def test_rotation_correction_is_checked():
     net = functools.partial(UWBGraphNet, hidden=16, heads=2, layers=2)
     with pytest.raises(ValueError, match="needs an IMU variant"):
         RangingOdometry(net, name="ug", rotation_correction="none")
+
+
+def _frame_at_truth(prep, k, yaw_err_deg, model):
+    """Step k's inputs with exact ranges at the true pose, and that pose turned by a yaw."""
+    x = {key: prep[key][k : k + 1] for key in model.step_inputs}
+    x.update(
+        {key: prep[key][None] for key in ("anchors_w", "tags_b", "tag_valid", "planar", "height")}
+    )
+    p, R = prep["gt_p_w"][k : k + 1], prep["gt_R_w"][k : k + 1]
+    tags_w = (R[:, None] @ x["tags_b"][..., None])[..., 0] + p[:, None]
+    exact = (tags_w[:, :, None] - x["anchors_w"][:, None]).norm(dim=-1)
+    x["ranges"], x["mask"] = exact, torch.ones_like(x["mask"])
+    turn = yaw_rotmat(torch.tensor([math.radians(yaw_err_deg)], dtype=R.dtype))
+    return x, p, turn @ R
+
+
+@pytest.mark.parametrize("err", [-8.0, -2.0, 3.0, 10.0])
+def test_ranging_yaw_step_turns_back_to_the_true_heading(flight, err):
+    """At gain 1 the step is one Gauss-Newton step in yaw: from a few degrees off with exact
+    ranges it lands within a tenth of the error of the truth (the opposite sign, near size)."""
+    _, prep = flight
+    model = _ir_model(True).double()
+    model.heading_gain, model.max_heading_step = 1.0, 1.0
+    x, p, R = _frame_at_truth(prep, 20, err, model)
+    step = math.degrees(model._ranging_yaw_step(x, p, R).item())
+    assert abs(step + err) < 0.1 * abs(err), (err, step)
+    model.heading_gain = 0.05
+    assert math.degrees(model._ranging_yaw_step(x, p, R).item()) == pytest.approx(0.05 * step)
+
+
+def test_ranging_yaw_step_is_bounded_robust_and_zero_without_ranges(flight):
+    _, prep = flight
+    model = _ir_model(True).double()
+    model.heading_gain, model.max_heading_step = 1.0, 1.0
+    x, p, R = _frame_at_truth(prep, 20, 6.0, model)
+    clean = model._ranging_yaw_step(x, p, R).item()
+    nlos = dict(x, ranges=x["ranges"].clone())
+    nlos["ranges"][0, 0, 0] += 3.0  # one NLOS range, 3 m long
+    robust = model._ranging_yaw_step(nlos, p, R).item()
+    model.heading_huber = 1e3  # no down-weighting: plain least squares
+    plain = model._ranging_yaw_step(nlos, p, R).item()
+    assert abs(robust - clean) < 0.5 * abs(plain - clean)
+    none = dict(x, mask=torch.zeros_like(x["mask"]))
+    assert model._ranging_yaw_step(none, p, R).item() == 0.0
+    model.max_heading_step = 0.01
+    assert model._ranging_yaw_step(x, p, R).abs().item() == pytest.approx(0.01)
+
+
+def test_ranging_heading_recovers_a_wrong_start_online(flight):
+    """``rotation_correction="ranging"`` on the (noisy, simulated) flight from a 30 deg wrong
+    start: the yaw error after 5 s is a fraction of the start's, while with ``none`` the
+    gyro keeps it."""
+    _, prep = flight
+    model = _ir_model(True).double()  # untrained: the graph's last layer is small
+    errors = {}
+    for mode in ("none", "ranging"):
+        model.rotation_correction = mode
+        model.heading_gain = 0.1
+        R0 = (
+            yaw_rotmat(torch.tensor([math.radians(30.0)], dtype=torch.float64)) @ prep["gt_R_w"][:1]
+        )
+        state = model.initial_state(prep["gt_p_w"][:1], R0, prep["gt_v_w"][:1])
+        static = {
+            k: prep[k][None] for k in ("anchors_w", "tags_b", "tag_valid", "planar", "height")
+        }
+        for k in range(100):
+            x = dict(static, **{key: prep[key][k : k + 1] for key in model.step_inputs})
+            state, _ = model.step(state, x)
+        dyaw = yaw_of(state["R"] @ prep["gt_R_w"][99:100].transpose(-1, -2))
+        errors[mode] = abs(math.degrees(dyaw.item()))
+    assert errors["none"] > 25.0
+    assert errors["ranging"] < 10.0, errors
+
+
+def test_ranging_options_are_checked():
+    net = functools.partial(UWBGraphNet, hidden=16, heads=2, layers=2)
+    with pytest.raises(ValueError, match="needs an IMU variant"):
+        RangingOdometry(net, name="ug", rotation_correction="ranging")
+    ir = functools.partial(InertialNet, feat_dim=4, channels=8, hidden=16)
+    with pytest.raises(ValueError, match="heading_gain must be in"):
+        RangingOdometry(net, name="ir_ug", inertial=ir, heading_gain=0.0)
+
+
+def test_gyro_correction_off_is_the_strapdown_increment(flight):
+    """``gyro_correction=False``: however large the delta head's output, the rotation
+    increment is the integrated rate samples alone."""
+    _, prep = flight
+    ir = InertialNet(feat_dim=4, channels=8, hidden=16, gyro_correction=False).double()
+    torch.nn.init.normal_(ir.delta_head[-1].weight, std=10.0)
+    torch.nn.init.normal_(ir.delta_head[-1].bias, std=10.0)
+    k = slice(10, 11)
+    R = prep["gt_R_w"][k]
+    h = ir.initial_state(1, R)
+    out = ir(
+        prep["imu"][k],
+        prep["imu_dt"][k],
+        prep["imu_mask"][k],
+        R,
+        prep["gt_v_w"][k],
+        prep["step_dt"][k],
+        h,
+    )
+    m = prep["imu_mask"][k].double()[..., None]
+    gyr_w = (R[:, None] @ prep["imu"][k][..., 3:, None])[..., 0] * m
+    dtheta = (gyr_w * (prep["imu_dt"][k] * m[..., 0])[..., None]).sum(1)
+    torch.testing.assert_close(out["delta_R"], roma.rotvec_to_rotmat(dtheta))
+    ir.gyro_correction = True
+    again = ir(
+        prep["imu"][k],
+        prep["imu_dt"][k],
+        prep["imu_mask"][k],
+        R,
+        prep["gt_v_w"][k],
+        prep["step_dt"][k],
+        h,
+    )
+    assert not torch.allclose(again["delta_R"], out["delta_R"])
