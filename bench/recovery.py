@@ -1,7 +1,7 @@
 """Heading recovery of trained runs: online passes started with a wrong heading.
 
     python bench/recovery.py RUN_DIR [RUN_DIR ...] [--split val] [--offsets 0,45,90,180]
-        [--rotation-correction graph,none] [--data-root PATH] [--no-write]
+        [--rotation-correction graph,none,ranging] [--data-root PATH] [--no-write]
 
 Each run directory is one `nrio-train` run (its ``config.yaml`` and ``checkpoints/best.ckpt``).
 Every sequence of the split is passed online, as the test protocol does, but from its ULS pose
@@ -13,10 +13,11 @@ degrees, the rotation and xy RMSE, and the latest time (s after the start) at wh
 sequence's heading error was still above 30 degrees. Use the validation split to compare
 training configs; the test split is for reporting only.
 
-``--rotation-correction graph,none`` also passes the IR variants with the graph's rotation
-output ignored (`RangingOdometry.rotation_correction`): the orientation then comes from the IR's
-integrated gyro alone, which tells whether the graph's rotation corrections hold the heading
-or drift it away.
+``--rotation-correction graph,none,ranging`` passes the IR variants with each way of correcting
+the orientation (`RangingOdometry.rotation_correction`, switched on the trained model): the
+graph's rotation output (``graph``), the IR's integrated gyro alone (``none``: do the graph's
+rotation corrections hold the heading or drift it away?), or the gyro with the lever-arm yaw
+step (``ranging``). The variants without an IMU have ``graph`` only.
 """
 
 from __future__ import annotations
@@ -103,7 +104,7 @@ def main() -> None:
     ap.add_argument(
         "--rotation-correction",
         default="graph",
-        help="comma-separated graph,none: also pass the IR variants without the graph's rotation",
+        help="comma-separated graph,none,ranging: how the IR variants correct their orientation",
     )
     ap.add_argument("--data-root", default=None, help="override the runs' data.root")
     ap.add_argument("--no-write", action="store_true", help="print only")
@@ -117,7 +118,7 @@ def main() -> None:
         for r in recovery(run, args.split, offsets, args.settle, args.data_root, modes)
     ]
     lines = [
-        f"| run | graph rotation | start yaw offset [deg] | frames > {BAD_DEG:.0f} deg "
+        f"| run | rotation correction | start yaw offset [deg] | frames > {BAD_DEG:.0f} deg "
         "| rot RMSE [deg] | xy RMSE [m] | xyz RMSE [m] | last frame > 30 deg [s] |",
         "|---|---|---:|---:|---:|---:|---:|---:|",
     ]
@@ -134,7 +135,7 @@ def main() -> None:
             f"`python bench/recovery.py RUN_DIR ... --split {args.split} --offsets "
             f"{args.offsets} --rotation-correction {args.rotation_correction}`: online "
             f"passes over the {args.split} split from the ULS pose turned by each yaw offset "
-            f"(and without the graph's rotation output where asked); figures over the frames "
+            f"(with each rotation correction asked for); figures over the frames "
             f"from {args.settle:g} s after the start on. {machine()}\n\n{table}"
         )
         update_section("Heading recovery (trained runs)", body)
