@@ -14,3 +14,4 @@ max_accel_bias: 1.0  # m/s^2 per axis, bound on the carried accelerometer bias
 heading_gain: 0.05      # fraction of the per-frame yaw step applied per step
 heading_huber: 0.3      # m, range residuals beyond it are down-weighted
 max_heading_step: 0.02  # rad, bound on one step's turn
+tilt_gain: 0.0          # > 0: roll / pitch levelled toward the specific force each step (fusion.py)

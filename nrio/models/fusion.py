@@ -92,7 +92,11 @@ class RangingOdometry(nn.Module):
         with a steady gain does. It needs no training and may be switched on a trained model.
     heading_gain: fraction of the per-frame yaw step applied per step (``ranging``).
     heading_huber: metres; range residuals beyond it are down-weighted (NLOS, multipath).
-    max_heading_step: bound (rad) on one step's ``ranging`` turn.
+    max_heading_step: bound (rad) on one step's ``ranging`` turn (and ``tilt_gain``'s).
+    tilt_gain: IR variants; 0 (default): off. Else each step turns roll and pitch by this
+        fraction of the angle between the step's mean specific force (rotated to W) and the
+        carried velocity's change plus gravity, the levelling of a complementary filter: the
+        IR's gyro, learned correction or not, leaves the tilt to drift (docs/results/README.md).
     graph_layout: how a step's graphs reach the graph network: ``dense`` (padded tensors,
         `nrio.graphs.builder.DenseGraphs`: masked softmaxes, no scatter), ``sparse``
         (`torch_geometric` `HeteroData`) or ``auto`` (default: dense where at least half of the
@@ -122,6 +126,7 @@ class RangingOdometry(nn.Module):
         heading_gain: float = 0.05,
         heading_huber: float = 0.3,
         max_heading_step: float = 0.02,
+        tilt_gain: float = 0.0,
     ):
         super().__init__()
         self.name = name
@@ -151,6 +156,9 @@ class RangingOdometry(nn.Module):
             raise ValueError(f"heading_gain must be in (0, 1], not {heading_gain!r}")
         self.heading_gain, self.heading_huber = float(heading_gain), float(heading_huber)
         self.max_heading_step = float(max_heading_step)
+        if not 0 <= tilt_gain <= 1:
+            raise ValueError(f"tilt_gain must be in [0, 1], not {tilt_gain!r}")
+        self.tilt_gain = float(tilt_gain)
         if inertial is not None:
             self.velocity_gain_logit = nn.Parameter(_logit(velocity_gain).expand(3).clone())
             self.bias_gain_logit = nn.Parameter(_logit(bias_gain).expand(3).clone())
@@ -295,6 +303,9 @@ class RangingOdometry(nn.Module):
             b = state["b"] - torch.sigmoid(self.bias_gain_logit) * innovation / dt
             new_state["b"] = b.clamp(-self.max_accel_bias, self.max_accel_bias)
             new_state["h"] = ir["h"]
+            if self.tilt_gain > 0:
+                R_new_w = self._level(x, R_new_w, (new_state["v"] - state["v"]) / dt) @ R_new_w
+                new_state["R"] = R_new_w
         outputs.update(
             p_w=p_new_w,
             R_w=R_new_w,
@@ -302,6 +313,20 @@ class RangingOdometry(nn.Module):
             R_n=rotations_w_to_n(R_new_w, Rn),
         )
         return new_state, outputs
+
+    def _level(self, x: dict[str, Tensor], R_w: Tensor, accel_w: Tensor) -> Tensor:
+        """[B,3,3] the ``tilt_gain`` turn in W: the step's mean specific force, rotated to W,
+        turned toward ``accel_w + g`` (``accel_w``: the change of the carried velocity, which the
+        graph keeps on the truth, so over the gain's time constant it averages to the true
+        acceleration). Its axis is horizontal: it corrects roll and pitch, never the yaw."""
+        f_w = (R_w @ self.mean_specific_force(x["imu"], x["imu_mask"])[..., None])[..., 0]
+        target = accel_w + accel_w.new_tensor([0.0, 0.0, self.inertial.gravity])
+        axis = torch.linalg.cross(f_w, target)
+        axis = axis / (f_w.norm(dim=-1) * target.norm(dim=-1)).clamp_min(1e-6)[:, None]  # sin
+        turn = self.tilt_gain * axis
+        norm = turn.norm(dim=-1, keepdim=True)
+        turn = turn * (self.max_heading_step / norm.clamp_min(self.max_heading_step))
+        return roma.rotvec_to_rotmat(turn)
 
     def _ranging_yaw_step(self, x: dict[str, Tensor], p_w: Tensor, R_w: Tensor) -> Tensor:
         """[B] the ``ranging`` turn (rad about W's z) at the pose (p_w, R_w).
