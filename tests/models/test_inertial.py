@@ -289,29 +289,15 @@ def test_gyro_correction_off_is_the_strapdown_increment(flight):
     k = slice(10, 11)
     R = prep["gt_R_w"][k]
     h = ir.initial_state(1, R)
-    out = ir(
-        prep["imu"][k],
-        prep["imu_dt"][k],
-        prep["imu_mask"][k],
-        R,
-        prep["gt_v_w"][k],
-        prep["step_dt"][k],
-        h,
-    )
+    args = [prep[key][k] for key in ("imu", "imu_dt", "imu_mask")]
+    args += [R, prep["gt_v_w"][k], prep["step_dt"][k], h]
+    out = ir(*args)
     m = prep["imu_mask"][k].double()[..., None]
     gyr_w = (R[:, None] @ prep["imu"][k][..., 3:, None])[..., 0] * m
     dtheta = (gyr_w * (prep["imu_dt"][k] * m[..., 0])[..., None]).sum(1)
     torch.testing.assert_close(out["delta_R"], roma.rotvec_to_rotmat(dtheta))
     ir.gyro_correction = True
-    again = ir(
-        prep["imu"][k],
-        prep["imu_dt"][k],
-        prep["imu_mask"][k],
-        R,
-        prep["gt_v_w"][k],
-        prep["step_dt"][k],
-        h,
-    )
+    again = ir(*args)
     assert not torch.allclose(again["delta_R"], out["delta_R"])
 
 
