@@ -46,6 +46,7 @@ augment:
   imu_bias: {accel_sigma: 0.05, gyro_sigma: 0.002}   # per-window IMU bias (IR variants only)
 evaluate:
   splits: [val, test]    # online passes after training (baselines: cfg.baselines)
+  rotation_correction: null  # IR variants: graph | none | ranging for these passes (null: as trained)
 paths:
   run_dir: ${hydra:runtime.output_dir}
 

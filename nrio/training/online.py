@@ -96,6 +96,20 @@ def run_online_many(
     return out
 
 
+def override_rotation_correction(model: RangingOdometry, value: str | None, key: str) -> None:
+    """Set the online passes' rotation correction (`RangingOdometry.rotation_correction`) of a
+    trained model; None keeps the trained one. A value the model cannot take (``ranging`` for
+    a variant without an IMU) is a `ConfigError` naming ``key``, raised before any work."""
+    from nrio.config_schema import ConfigError
+
+    if value is None:
+        return
+    try:
+        model.rotation_correction = str(value)
+    except ValueError as e:
+        raise ConfigError(key, str(e)) from None
+
+
 def _pad_steps(v: torch.Tensor, T: int, key: str) -> torch.Tensor:
     """Pad a per-step tensor to T steps by repeating its last step, without measurements."""
     n = len(v)

@@ -9,15 +9,32 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 from hydra import compose, initialize_config_dir
 
 from nrio.cli import predict, train
 from nrio.config import config_dir
+from nrio.config_schema import ConfigError
 from nrio.data.folder import read_sequence, write_sequence
 from nrio.data.synthetic import make_sequence
 from nrio.localizer import Localizer, load_model
 from nrio.training.online import run_online
 from nrio.training.prepare import prepare_sequence, step_durations
+
+
+def _train_overrides(root: Path) -> list[str]:
+    return [
+        "data=folder",
+        f"data.root={root}",
+        "data.train=[a]",
+        "data.val=[b]",
+        "data.test=[c]",
+        "model=ir_ulsg",
+        "model.inertial.hidden=8",
+        "model.inertial.channels=8",
+        "debug=smoke",
+        "baselines={}",
+    ]
 
 
 @pytest.fixture(scope="module")
@@ -30,23 +47,32 @@ def trained(tmp_path_factory) -> tuple[Path, Path]:
     nogt = dataclasses.replace(read_sequence(root / "c"), name="c_nogt", gt_t=None, gt=None)
     write_sequence(nogt, root / "c_nogt")
     run_dir = tmp_path_factory.mktemp("run")
-    overrides = [
-        "data=folder",
-        f"data.root={root}",
-        "data.train=[a]",
-        "data.val=[b]",
-        "data.test=[c]",
-        "model=ir_ulsg",
-        "model.inertial.hidden=8",
-        "model.inertial.channels=8",
-        "debug=smoke",
-        "baselines={}",
-    ]
     with initialize_config_dir(config_dir=config_dir(), version_base="1.3"):
-        cfg = compose("train", overrides=overrides)
+        cfg = compose("train", overrides=_train_overrides(root))
     metrics = train.run(cfg, run_dir)
     assert "ir_ulsg/test/ape_xyz_rmse" in metrics
     return root, run_dir / "checkpoints" / "last.ckpt"
+
+
+def test_train_evaluates_with_the_rotation_correction_asked_for(trained, tmp_path):
+    """``evaluate.rotation_correction=ranging``: the same training (same seed, same weights),
+    online passes with the lever-arm yaw step: the checkpoint is the same, the test
+    trajectory is not."""
+    root, ckpt = trained
+    with initialize_config_dir(config_dir=config_dir(), version_base="1.3"):
+        cfg = compose(
+            "train", overrides=[*_train_overrides(root), "evaluate.rotation_correction=ranging"]
+        )
+    train.run(cfg, tmp_path)
+    tum = Path("trajectories") / "ir_ulsg" / "test" / "c.tum"
+    assert (tmp_path / tum).read_text() != (ckpt.parent.parent / tum).read_text()
+    a, _ = load_model(ckpt)
+    b, _ = load_model(tmp_path / "checkpoints" / "last.ckpt")
+    assert all(
+        torch.equal(x, y)
+        for x, y in zip(a.state_dict().values(), b.state_dict().values(), strict=True)
+    )
+    assert b.rotation_correction == "graph"  # the checkpoint keeps what it was trained with
 
 
 def test_localizer_streams_the_same_poses_as_the_offline_pass(trained):
@@ -131,3 +157,22 @@ def test_online_pass_from_a_turned_start(trained):
     dyaw = np.degrees(quat_to_yaw(turned[:3, 3:7]) - quat_to_yaw(plain[:3, 3:7]))
     np.testing.assert_allclose((dyaw + 180) % 360 - 180, 90.0, atol=0.05)
     np.testing.assert_allclose(turned[0, :3], plain[0, :3], atol=1e-5)
+
+
+def test_predict_with_another_rotation_correction(trained, tmp_path):
+    """``rotation_correction=ranging`` runs the trained IR-ULSG with the lever-arm yaw step
+    instead of its trained correction: other orientations; a bad value names the key."""
+    root, ckpt = trained
+
+    def predict_with(*extra):
+        with initialize_config_dir(config_dir=config_dir(), version_base="1.3"):
+            cfg = compose(
+                "predict", overrides=[f"ckpt={ckpt}", f"data.root={root}", "data.test=[c]", *extra]
+            )
+        out = tmp_path / "_".join(extra or ("default",))
+        predict.run(cfg, out)
+        return (out / "trajectories" / "ir_ulsg" / "test" / "c.tum").read_text()
+
+    assert predict_with("rotation_correction=ranging") != predict_with()
+    with pytest.raises(ConfigError, match="rotation_correction: rotation_correction must be"):
+        predict_with("rotation_correction=yaw")

@@ -11,6 +11,7 @@ from hydra.utils import instantiate
 
 from nrio.cli.train import build, run
 from nrio.config import config_dir
+from nrio.config_schema import ConfigError
 from nrio.data.synthetic import tiny_dataset_overrides, write_tiny_dataset
 
 CONF = Path(config_dir())
@@ -85,3 +86,12 @@ def test_smoke_run_of_each_variant(variant, tiny_root, tmp_path):
     assert (tmp_path / "trajectories" / variant / "test" / "c.tum").is_file()
     assert list((tmp_path / "tensorboard").glob("events.out.tfevents.*"))
     assert (tmp_path / "config.yaml").read_text().startswith("# git commit:")
+
+
+def test_an_evaluation_rotation_correction_the_variant_cannot_take_fails_before_training(
+    tiny_root, tmp_path
+):
+    cfg = _compose(_tiny(tiny_root, "model=ug", "evaluate.rotation_correction=ranging"))
+    with pytest.raises(ConfigError, match="evaluate.rotation_correction: .*needs an IMU variant"):
+        run(cfg, tmp_path)
+    assert not (tmp_path / "checkpoints").exists()  # nothing was trained
