@@ -20,7 +20,7 @@ from nrio.data.splits import load_splits
 from nrio.evaluation.report import print_table
 from nrio.evaluation.runner import evaluate_method, write_json
 from nrio.localizer import load_model
-from nrio.training.online import ModelMethod, override_rotation_correction
+from nrio.training.online import ModelMethod, checked_rotation_correction
 
 log = logging.getLogger("nrio.predict")
 
@@ -30,7 +30,11 @@ def run(cfg: DictConfig, out_dir: Path) -> dict[str, float]:
     if cfg.threads:
         torch.set_num_threads(int(cfg.threads))
     model, info = load_model(cfg.ckpt)
-    override_rotation_correction(model, cfg.get("rotation_correction"), "rotation_correction")
+    rotation = checked_rotation_correction(
+        model, cfg.get("rotation_correction"), "rotation_correction"
+    )
+    if rotation is not None:
+        model.rotation_correction = rotation
     splits = [s for s in cfg.splits if cfg.data.get(s)]
     if not splits:
         raise ValueError(f"nothing to predict: data.{'/'.join(cfg.splits)} is empty")

@@ -7,7 +7,6 @@ events and the resolved config.
 
 from __future__ import annotations
 
-import copy
 import logging
 import os
 import subprocess
@@ -33,7 +32,7 @@ from nrio.training.checkpoint_io import (
     newest_valid_checkpoint,
 )
 from nrio.training.module import NRIOModule
-from nrio.training.online import ModelMethod, override_rotation_correction
+from nrio.training.online import ModelMethod, checked_rotation_correction
 
 log = logging.getLogger("nrio.train")
 
@@ -125,11 +124,9 @@ def run(cfg: DictConfig, run_dir: Path) -> dict[str, float]:
     log.info("resolved config:\n%s", OmegaConf.to_yaml(cfg, resolve=True))
 
     dm, module, trainer = build(cfg)
-    eval_rotation = cfg.evaluate.get("rotation_correction")
-    if eval_rotation is not None:  # checked on a copy now: a bad value fails before training
-        override_rotation_correction(
-            copy.deepcopy(module.model), eval_rotation, "evaluate.rotation_correction"
-        )
+    eval_rotation = checked_rotation_correction(  # a bad value fails before training
+        module.model, cfg.evaluate.get("rotation_correction"), "evaluate.rotation_correction"
+    )
     dm.setup()
     ckpt_path = cfg.ckpt_path
     if ckpt_path == "last":  # the newest checkpoint that loads (a corrupt one is skipped)
@@ -152,7 +149,7 @@ def run(cfg: DictConfig, run_dir: Path) -> dict[str, float]:
     splits = {s: dm.sequences[s] for s in cfg.evaluate.splits if dm.sequences.get(s)}
     name = module.model.name
     if eval_rotation is not None:
-        override_rotation_correction(module.model, eval_rotation, "evaluate.rotation_correction")
+        module.model.rotation_correction = eval_rotation
         log.info("online passes with rotation_correction=%s", eval_rotation)
     metrics, _ = evaluate_method(
         ModelMethod(module.model, OmegaConf.to_container(cfg.prior_uls, resolve=True)),

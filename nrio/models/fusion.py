@@ -158,6 +158,8 @@ class RangingOdometry(nn.Module):
         self.max_heading_step = float(max_heading_step)
         if not 0 <= tilt_gain <= 1:
             raise ValueError(f"tilt_gain must be in [0, 1], not {tilt_gain!r}")
+        if tilt_gain and inertial is None:
+            raise ValueError(f"model {name}: tilt_gain needs an IMU variant (ir_ug, ir_ulsg)")
         self.tilt_gain = float(tilt_gain)
         if inertial is not None:
             self.velocity_gain_logit = nn.Parameter(_logit(velocity_gain).expand(3).clone())
@@ -174,6 +176,11 @@ class RangingOdometry(nn.Module):
 
     @rotation_correction.setter
     def rotation_correction(self, value: str) -> None:
+        self.check_rotation_correction(value)
+        self._rotation_correction = value
+
+    def check_rotation_correction(self, value: str) -> None:
+        """A ValueError unless this model can take ``value`` as its rotation correction."""
         if value not in ROTATION_CORRECTIONS:
             raise ValueError(
                 f"rotation_correction must be one of {ROTATION_CORRECTIONS}, not {value!r}"
@@ -183,7 +190,6 @@ class RangingOdometry(nn.Module):
                 f"model {self.name}: rotation_correction={value!r} needs an IMU variant (ir_ug, "
                 "ir_ulsg): without the IR's gyro the orientation has nothing to carry it"
             )
-        self._rotation_correction = value
 
     @property
     def step_inputs(self) -> tuple[str, ...]:

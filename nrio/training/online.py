@@ -96,18 +96,20 @@ def run_online_many(
     return out
 
 
-def override_rotation_correction(model: RangingOdometry, value: str | None, key: str) -> None:
-    """Set the online passes' rotation correction (`RangingOdometry.rotation_correction`) of a
-    trained model; None keeps the trained one. A value the model cannot take (``ranging`` for
-    a variant without an IMU) is a `ConfigError` naming ``key``, raised before any work."""
+def checked_rotation_correction(model: RangingOdometry, value: str | None, key: str) -> str | None:
+    """``value`` (None: keep the trained one) if ``model`` can take it as the rotation
+    correction of its online passes (`RangingOdometry.rotation_correction`), else a
+    `ConfigError` naming ``key`` (``ranging`` for a variant without an IMU). It only checks,
+    so that a bad value fails before any work; the caller sets it when the passes come."""
     from nrio.config_schema import ConfigError
 
     if value is None:
-        return
+        return None
     try:
-        model.rotation_correction = str(value)
+        model.check_rotation_correction(str(value))
     except ValueError as e:
         raise ConfigError(key, str(e)) from None
+    return str(value)
 
 
 def _pad_steps(v: torch.Tensor, T: int, key: str) -> torch.Tensor:

@@ -277,6 +277,8 @@ def test_ranging_options_are_checked():
         RangingOdometry(net, name="ir_ug", inertial=ir, heading_gain=0.0)
     with pytest.raises(ValueError, match="tilt_gain must be in"):
         RangingOdometry(net, name="ir_ug", inertial=ir, tilt_gain=-0.1)
+    with pytest.raises(ValueError, match="tilt_gain needs an IMU variant"):
+        RangingOdometry(net, name="ug", tilt_gain=0.02)
 
 
 def test_gyro_correction_off_is_the_strapdown_increment(flight):
