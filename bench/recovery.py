@@ -9,8 +9,9 @@ turned by each yaw offset: a model that has learned to correct its heading from 
 returns to the truth; one that has not keeps (or flips to) a wrong heading for the whole run,
 which short validation windows never show. Reported per offset, over the split's frames from
 ``--settle`` seconds after the start on: the share of frames with a heading error above 30
-degrees, the rotation and xy RMSE, and the latest time (s after the start) at which a
-sequence's heading error was still above 30 degrees. Use the validation split to compare
+degrees, the heading (yaw) RMSE (not the full rotation: roll and pitch are left out), the xy
+and xyz RMSE, and the latest time (s after the start) at which a sequence's heading error was
+still above 30 degrees. Use the validation split to compare
 training configs; the test split is for reporting only.
 
 ``--rotation-correction graph,none,ranging`` passes the IR variants with each way of correcting
@@ -84,7 +85,7 @@ def recovery(
                 "rotation": mode,
                 "offset": off,
                 "bad": float((e > BAD_DEG).mean()),
-                "rot_rmse": float(np.sqrt((e**2).mean())),
+                "yaw_rmse": float(np.sqrt((e**2).mean())),
                 "xy_rmse": float(np.sqrt((d**2).mean())),
                 "xyz_rmse": float(np.sqrt((d3**2).mean())),
                 "last_bad_s": last_bad,
@@ -119,13 +120,13 @@ def main() -> None:
     ]
     lines = [
         f"| run | rotation correction | start yaw offset [deg] | frames > {BAD_DEG:.0f} deg "
-        "| rot RMSE [deg] | xy RMSE [m] | xyz RMSE [m] | last frame > 30 deg [s] |",
+        "| yaw RMSE [deg] | xy RMSE [m] | xyz RMSE [m] | last frame > 30 deg [s] |",
         "|---|---|---:|---:|---:|---:|---:|---:|",
     ]
     for r in rows:
         lines.append(
             f"| {r['run']} | {r['rotation']} | {r['offset']:.0f} | {100 * r['bad']:.1f} % "
-            f"| {r['rot_rmse']:.1f} | {r['xy_rmse']:.4f} | {r['xyz_rmse']:.4f} "
+            f"| {r['yaw_rmse']:.1f} | {r['xy_rmse']:.4f} | {r['xyz_rmse']:.4f} "
             f"| {r['last_bad_s']:.1f} |"
         )
     table = "\n".join(lines)
