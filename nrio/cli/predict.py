@@ -17,6 +17,7 @@ from omegaconf import DictConfig, OmegaConf
 from nrio.cli._hydra import hydra_entry
 from nrio.data.errors import DataFormatError
 from nrio.data.splits import load_splits
+from nrio.evaluation.compare import trained_run
 from nrio.evaluation.report import print_table
 from nrio.evaluation.runner import evaluate_method, write_json
 from nrio.localizer import load_model
@@ -44,7 +45,9 @@ def run(cfg: DictConfig, out_dir: Path) -> dict[str, float]:
         method, data, out_dir=out_dir, warmup=False, data_root=cfg.data.get("root")
     )
     write_json(out_dir / "metrics.json", metrics)
-    (out_dir / "config.yaml").write_text(OmegaConf.to_yaml(cfg, resolve=True))
+    record = OmegaConf.to_container(cfg, resolve=True)
+    record["trained"] = trained_run(cfg.ckpt, model.name)  # nrio-compare groups by it
+    (out_dir / "config.yaml").write_text(OmegaConf.to_yaml(OmegaConf.create(record)))
     n = sum(len(v) for v in trajectories.values())
     with_gt = sum(s.has_gt for seqs in data.values() for s in seqs)
     if with_gt:

@@ -10,6 +10,11 @@ group's figures are the mean and sample standard deviation over its runs (seeds)
 evaluated in every run (``uls``, ``uls_calib``, ...) are rows too: runs that give them identical
 figures (same data, deterministic method) count once.
 
+An ``nrio-predict`` run (a trained checkpoint passed over other sequences) is grouped as the
+training run whose checkpoint it passed (its ``trained`` record, `trained_run`: scene, model,
+seed, overrides), plus its own overrides other than ``ckpt`` (``rotation_correction=ranging``):
+so that several checkpoints passed over the same new flights compare as their training runs do.
+
 A run without ``metrics.json`` is ``failed``, one whose ``metrics.json`` lacks the model's figures
 of the split is ``missing``: both are listed as rows of their own, never dropped.
 
@@ -107,14 +112,38 @@ def _is_grouping(o: str) -> bool:
     return "=" in o and key not in GROUPING_EXCLUDED and not key.startswith("hydra")
 
 
+def run_overrides(path: Path) -> list[str]:
+    """The command-line overrides of a run directory: Hydra's record of them, else the name of
+    the sweep subdir (Hydra's override_dirname)."""
+    overrides = _load_yaml(path / ".hydra" / "overrides.yaml")
+    if not isinstance(overrides, list):
+        overrides = path.name.split(",") if "=" in path.name else []
+    return [str(o) for o in overrides]
+
+
+def trained_run(ckpt: str | Path, model: str) -> dict:
+    """What `read_run` needs to group an ``nrio-predict`` run with the training run of its
+    checkpoint: ``{run, scene, model, seed, overrides}``. A checkpoint outside an ``nrio-train``
+    run directory (``RUN/checkpoints/*.ckpt`` next to ``RUN/config.yaml``) gives the model's
+    name alone."""
+    record = {"run": None, "scene": None, "model": model, "seed": None, "overrides": []}
+    run = Path(ckpt).resolve().parent.parent
+    if Path(ckpt).resolve().parent.name != "checkpoints" or not (run / "config.yaml").is_file():
+        return record
+    source = read_run(run)
+    record.update(run=str(run), scene=source.scene, seed=source.seed, overrides=list(source.extras))
+    return record
+
+
 def read_run(path: str | Path, split: str = "test") -> Run:
     """Read one run directory (config, overrides, Hydra's choices, metrics) and judge it."""
     path = Path(path)
     cfg = _load_yaml(path / "config.yaml") or _load_yaml(path / ".hydra" / "config.yaml") or {}
-    overrides = _load_yaml(path / ".hydra" / "overrides.yaml")
-    if not isinstance(overrides, list):  # the sweep subdir is Hydra's override_dirname
-        overrides = path.name.split(",") if "=" in path.name else []
-    overrides = [str(o) for o in overrides]
+    overrides = run_overrides(path)
+    trained = cfg.get("trained") if isinstance(cfg.get("trained"), dict) else None
+    if trained:  # nrio-predict: the training run's variant, plus this run's own overrides
+        own = [o for o in overrides if _override_key(o) != "ckpt"]
+        overrides = [str(o) for o in trained.get("overrides") or []] + own
     ov = {_override_key(o): o.split("=", 1)[1] for o in overrides if "=" in o}
     hydra_cfg = _load_yaml(path / ".hydra" / "hydra.yaml") or {}
     choices = ((hydra_cfg.get("hydra") or {}).get("runtime") or {}).get("choices") or {}
@@ -131,19 +160,22 @@ def read_run(path: str | Path, split: str = "test") -> Run:
         status, reason = "failed", "no metrics.json (the run stopped early: see its log)"
 
     model = (cfg.get("model") or {}).get("name") if isinstance(cfg.get("model"), dict) else None
+    if trained:
+        model = trained.get("model")
     if model is None and metrics:  # nrio-train writes <model>/train/wall_s for the model only
         trained = [k.split("/")[0] for k in metrics if k.endswith("/train/wall_s")]
         model = trained[0] if trained else None
     if model is None and "method" not in cfg:  # nrio-eval runs have a method, no model
         model = ov.get("model") or choices.get("model")
-    seed = cfg.get("seed", ov.get("seed"))
+    seed = trained.get("seed") if trained else cfg.get("seed", ov.get("seed"))
     try:
         seed = None if seed is None else int(seed)
     except (TypeError, ValueError):
         seed = None
     # The scene: the experiment named on the command line, else the data named there, else
     # Hydra's choices (the default experiment).
-    scene = ov.get("experiment") or ov.get("data") or choices.get("experiment")
+    scene = (trained or {}).get("scene") or ov.get("experiment") or ov.get("data")
+    scene = scene or choices.get("experiment")
     scene = scene or choices.get("data") or "-"
     extras = tuple(
         sorted(o for o in overrides if _is_grouping(o) and not o.startswith(f"data={scene}"))

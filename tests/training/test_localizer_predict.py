@@ -176,3 +176,42 @@ def test_predict_with_another_rotation_correction(trained, tmp_path):
     assert predict_with("rotation_correction=ranging") != predict_with()
     with pytest.raises(ConfigError, match="rotation_correction: rotation_correction must be"):
         predict_with("rotation_correction=yaw")
+
+
+def test_compare_groups_predict_runs_as_the_training_runs_they_passed(trained, tmp_path):
+    """nrio-predict records the training run of its checkpoint, so that nrio-compare groups
+    predictions over new flights by the training run's model and seed (not as a baseline), with
+    the prediction's own overrides (``rotation_correction``) as part of the variant."""
+    import shutil
+
+    import yaml
+
+    from nrio.evaluation import compare
+
+    root, ckpt = trained
+    for extra in ([], ["rotation_correction=ranging"]):
+        with initialize_config_dir(config_dir=config_dir(), version_base="1.3"):
+            cfg = compose(
+                "predict",
+                overrides=[f"ckpt={ckpt}", f"data.root={root}", "data.val=[b]", "splits=[val]"]
+                + extra,
+            )
+        predict.run(cfg, tmp_path / "preds" / (extra[0] if extra else "as_trained"))
+    seed = yaml.safe_load((ckpt.parent.parent / "config.yaml").read_text())["seed"]
+    runs = [compare.read_run(p, split="val") for p in compare.find_runs([tmp_path / "preds"])]
+    assert [(r.model, r.seed, r.status) for r in runs] == [("ir_ulsg", seed, "ok")] * 2
+    rows, _ = compare.aggregate(runs, "val", ["ape_xyz_rmse"])
+    assert {r.method for r in rows if r.kind == "model"} == {
+        "ir_ulsg",
+        "ir_ulsg rotation_correction=ranging",
+    }
+    assert not [r for r in rows if r.kind != "model"]
+    # A checkpoint outside a training run: the model's name alone.
+    loose = shutil.copy(ckpt, tmp_path / "loose.ckpt")
+    assert compare.trained_run(loose, "ir_ulsg") == {
+        "run": None,
+        "scene": None,
+        "model": "ir_ulsg",
+        "seed": None,
+        "overrides": [],
+    }
