@@ -24,9 +24,14 @@ module:
   init_tilt_sigma_deg: 2.0   # roll/pitch errors (an accelerometer levelling in motion)
   init_uls_prob: 0.3
 augment:
-  # Anchors fail for seconds at a time in a tunnel (power, network): a third of the training
-  # windows lose half of their anchors for 2-5 s, half of those down to one or two for 0.5-1.5 s.
-  anchor_outage: {p: 0.3, steps: [20, 50], fraction: 0.5, p_few: 0.5, few_steps: [5, 15]}
+  # Anchors fail for seconds at a time in a tunnel (power, network): half of the training windows
+  # lose half of their anchors for 3-6 s, half of those down to one or two for 1-3 s. The scene's
+  # windows last 10 s (3 s with 1-2 anchors) and in sparse stretches leave 1-2 for all of it;
+  # 2-5 s outages with 0.5-1.5 s of 1-2 anchors (until session 8) let the IR variants' error grow
+  # to metres there. Decided on 8 val flights no run had seen (rule 10 of
+  # docs/results/decision_rules_session8.md: IR-ULSG's mean xyz in the missing-anchor windows
+  # 1.950 -> 1.284 m, mean xyz 0.846 -> 0.669 m).
+  anchor_outage: {p: 0.5, steps: [30, 60], fraction: 0.5, p_few: 0.5, few_steps: [10, 30]}
 prior_uls:
   # ULS frames whose RMS range residual exceeds 0.3 m are invalid for the models (no ULS input
   # to ULSG / IR-ULSG there, no start from them): in the tunnel the residual tells the good ULS
