@@ -11,8 +11,8 @@ which short validation windows never show. Reported per offset, over the split's
 ``--settle`` seconds after the start on: the share of frames with a heading error above 30
 degrees, the heading (yaw) RMSE (not the full rotation: roll and pitch are left out), the xy
 and xyz RMSE, and the latest time (s after the start) at which a sequence's heading error was
-still above 30 degrees. Use the validation split to compare
-training configs; the test split is for reporting only.
+still above 30 degrees. Use the validation split to compare training configs; the test split
+is for reporting only.
 
 ``--rotation-correction graph,none,ranging`` passes the IR variants with each way of correcting
 the orientation (`RangingOdometry.rotation_correction`, switched on the trained model): the

@@ -4,11 +4,11 @@ A run directory is one that holds ``metrics.json``, ``config.yaml`` or ``.hydra/
 (``nrio-train`` and ``nrio-eval`` write them; a multirun directory holds one per job). Runs are
 grouped by scene (the ``experiment`` override, else the ``data`` override, else Hydra's
 ``experiment`` choice) and variant (the model's name plus the run's command-line overrides other
-than ``seed``, ``model``, ``experiment``, ``ckpt_path`` (a resumed run), ``hydra...`` and those
-that all runs share); each
-group's figures are the mean and sample standard deviation over its runs (seeds). The baselines
-evaluated in every run (``uls``, ``uls_calib``, ...) are rows too: runs that give them identical
-figures (same data, deterministic method) count once.
+than ``seed``, ``model``, ``experiment``, ``ckpt_path`` (a resumed run), ``ckpt`` (a
+prediction's checkpoint), ``hydra...`` and those that all runs share); each group's figures are
+the mean and sample standard deviation over its runs (seeds). The baselines evaluated in every
+run (``uls``, ``uls_calib``, ...) are rows too: runs that give them identical figures (same
+data, deterministic method) count once.
 
 An ``nrio-predict`` run (a trained checkpoint passed over other sequences) is grouped as the
 training run whose checkpoint it passed (its ``trained`` record, `trained_run`: scene, model,
@@ -39,7 +39,7 @@ from nrio.evaluation.conditions import CONDITIONS, read_errors_csv
 from nrio.evaluation.tum import read_tum
 
 RUN_MARKERS = ("metrics.json", "config.yaml", ".hydra/config.yaml")
-GROUPING_EXCLUDED = {"seed", "model", "experiment", "ckpt_path"}  # a resumed run: same variant
+GROUPING_EXCLUDED = {"seed", "model", "experiment", "ckpt_path", "ckpt"}  # resumed / predicted
 BASELINE_ORDER = ("uls", "uls_calib", "uls_knn", "eskf")
 METRIC_TITLES = {
     "ape_xy_rmse": "xy",
@@ -127,8 +127,9 @@ def trained_run(ckpt: str | Path, model: str) -> dict:
     run directory (``RUN/checkpoints/*.ckpt`` next to ``RUN/config.yaml``) gives the model's
     name alone."""
     record = {"run": None, "scene": None, "model": model, "seed": None, "overrides": []}
-    run = Path(ckpt).resolve().parent.parent
-    if Path(ckpt).resolve().parent.name != "checkpoints" or not (run / "config.yaml").is_file():
+    folder = Path(ckpt).resolve().parent
+    run = folder.parent
+    if folder.name != "checkpoints" or not (run / "config.yaml").is_file():
         return record
     source = read_run(run)
     record.update(run=str(run), scene=source.scene, seed=source.seed, overrides=list(source.extras))
@@ -142,8 +143,7 @@ def read_run(path: str | Path, split: str = "test") -> Run:
     overrides = run_overrides(path)
     trained = cfg.get("trained") if isinstance(cfg.get("trained"), dict) else None
     if trained:  # nrio-predict: the training run's variant, plus this run's own overrides
-        own = [o for o in overrides if _override_key(o) != "ckpt"]
-        overrides = [str(o) for o in trained.get("overrides") or []] + own
+        overrides = [str(o) for o in trained.get("overrides") or []] + overrides
     ov = {_override_key(o): o.split("=", 1)[1] for o in overrides if "=" in o}
     hydra_cfg = _load_yaml(path / ".hydra" / "hydra.yaml") or {}
     choices = ((hydra_cfg.get("hydra") or {}).get("runtime") or {}).get("choices") or {}
@@ -163,8 +163,8 @@ def read_run(path: str | Path, split: str = "test") -> Run:
     if trained:
         model = trained.get("model")
     if model is None and metrics:  # nrio-train writes <model>/train/wall_s for the model only
-        trained = [k.split("/")[0] for k in metrics if k.endswith("/train/wall_s")]
-        model = trained[0] if trained else None
+        models = [k.split("/")[0] for k in metrics if k.endswith("/train/wall_s")]
+        model = models[0] if models else None
     if model is None and "method" not in cfg:  # nrio-eval runs have a method, no model
         model = ov.get("model") or choices.get("model")
     seed = trained.get("seed") if trained else cfg.get("seed", ov.get("seed"))
@@ -175,8 +175,7 @@ def read_run(path: str | Path, split: str = "test") -> Run:
     # The scene: the experiment named on the command line, else the data named there, else
     # Hydra's choices (the default experiment).
     scene = (trained or {}).get("scene") or ov.get("experiment") or ov.get("data")
-    scene = scene or choices.get("experiment")
-    scene = scene or choices.get("data") or "-"
+    scene = scene or choices.get("experiment") or choices.get("data") or "-"
     extras = tuple(
         sorted(o for o in overrides if _is_grouping(o) and not o.startswith(f"data={scene}"))
     )
