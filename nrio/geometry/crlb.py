@@ -69,3 +69,101 @@ def position_crlb(
     bad = (info != 0) | (L.diagonal(dim1=-2, dim2=-1).amin(-1) < 1e-7) | ~torch.isfinite(bound)
     bound = torch.where(bad, torch.full_like(bound, float("inf")), bound)
     return bound[0] if single else bound
+
+
+def filter_position_bound(
+    anchors_w,
+    tags_b,
+    pose,
+    t,
+    sigma,
+    mask=None,
+    *,
+    accel_noise_density: float,
+    accel_bias_random_walk: float = 0.0,
+    accel_bias_init: float = 0.0,
+    prior_pos_std=(1.0, 1.0, 1.0),
+    prior_vel_std: float = 0.1,
+    pair_bias_std: float = 0.0,
+) -> Tensor:
+    """Per-axis position bound (m) of a causal estimator fusing the ranges with an IMU.
+
+    The covariance of a Kalman filter run along the true trajectory, i.e. the posterior
+    Cramér-Rao bound of the linearised problem: at step k it bounds the mean squared error of
+    any estimator that uses the ranges up to k and the accelerometer. It is optimistic in every
+    respect that would be hard to model, so that it stays a lower bound: the orientation, the
+    gravity and the anchors are known, the range noise is the Gaussian ``sigma`` alone (no NLOS
+    nor multipath), the accelerometer's white noise (``accel_noise_density``, m/s^2/sqrt(Hz)),
+    its bias random walk and turn-on bias are the only motion uncertainty. State: position,
+    velocity and accelerometer bias in W, plus one constant bias per tag-anchor pair with prior
+    std ``pair_bias_std`` when it is positive (0: the pair biases are known, as an estimator
+    trained on the same installation can learn them).
+
+    Args:
+        anchors_w: [A, 3]; tags_b: [M, 3]; pose: [T, 7] true poses at the range steps.
+        t: [T] step times (s), increasing.
+        sigma: range noise std, broadcastable to [T, M, A]; mask: [T, M, A] bool (default all).
+        prior_pos_std: [3] std of the start position (what the estimator knows before the
+            first range: e.g. the spread of the flights' heights); prior_vel_std: m/s.
+
+    Returns:
+        [T, 3] std bound of x, y, z after the update of each step.
+    """
+    f64 = torch.float64
+    anchors = torch.as_tensor(anchors_w, dtype=f64)
+    tags = torch.as_tensor(tags_b, dtype=f64)
+    pose = torch.as_tensor(pose, dtype=f64).reshape(-1, 7)
+    t = torch.as_tensor(t, dtype=f64).reshape(-1)
+    T, M, A = pose.shape[0], tags.shape[0], anchors.shape[0]
+    if t.shape[0] != T:
+        raise ValueError(f"t has {t.shape[0]} steps, pose {T}")
+    if T > 1 and not bool((t.diff() > 0).all()):
+        raise ValueError("t must be strictly increasing")
+    if accel_noise_density <= 0:
+        raise ValueError("accel_noise_density must be > 0")
+    R = roma.unitquat_to_rotmat(pose[:, 3:7])
+    diff = pose[:, None, None, :3] + torch.einsum("tij,mj->tmi", R, tags)[:, :, None] - anchors
+    u = diff / diff.norm(dim=-1, keepdim=True).clamp_min(1e-12)  # [T, M, A, 3]
+    w = 1.0 / torch.as_tensor(sigma, dtype=f64).expand(T, M, A) ** 2
+    if mask is not None:
+        w = w * torch.as_tensor(mask, dtype=torch.bool).reshape(T, M, A)
+    nb = M * A if pair_bias_std > 0 else 0
+    n = 9 + nb
+    eye3 = torch.eye(3, dtype=f64)
+    prior = torch.cat(
+        [
+            torch.as_tensor(prior_pos_std, dtype=f64).reshape(3),
+            torch.full((3,), prior_vel_std, dtype=f64),
+            torch.full((3,), max(accel_bias_init, 1e-9), dtype=f64),
+            torch.full((nb,), pair_bias_std, dtype=f64),
+        ]
+    )
+    P = torch.diag(prior**2)
+    out = torch.empty(T, 3, dtype=f64)
+    qa, qb = accel_noise_density**2, accel_bias_random_walk**2
+    for k in range(T):
+        if k:
+            dt = float(t[k] - t[k - 1])
+            F = torch.eye(n, dtype=f64)
+            F[0:3, 3:6] = dt * eye3
+            F[0:3, 6:9] = -0.5 * dt**2 * eye3
+            F[3:6, 6:9] = -dt * eye3
+            P = F @ P @ F.T
+            P[0:3, 0:3] += qa * dt**3 / 3 * eye3
+            P[0:3, 3:6] += qa * dt**2 / 2 * eye3
+            P[3:6, 0:3] += qa * dt**2 / 2 * eye3
+            P[3:6, 3:6] += qa * dt * eye3
+            P[6:9, 6:9] += qb * dt * eye3
+        wk = w[k].reshape(-1)
+        on = wk > 0
+        if on.any():
+            H = torch.zeros(int(on.sum()), n, dtype=f64)
+            H[:, 0:3] = u[k].reshape(-1, 3)[on]
+            if nb:
+                H[torch.arange(H.shape[0]), 9 + torch.nonzero(on).reshape(-1)] = 1.0
+            # information form: P <- (P^-1 + H^T W H)^-1, through a Cholesky factor of P^-1
+            info = torch.cholesky_inverse(torch.linalg.cholesky(P)) + H.T @ (wk[on, None] * H)
+            P = torch.cholesky_inverse(torch.linalg.cholesky(info))
+            P = 0.5 * (P + P.T)
+        out[k] = P.diagonal()[0:3].clamp_min(0).sqrt()
+    return out

@@ -6,7 +6,10 @@ is generated on first use (`ensure_dataset`). Per residual and per subset of fra
 inside/outside the anchors' hull, normal / anchor-loss window / its 1-2 anchor moments) it prints
 the position RMSE of ULS and the RMS of the Cramér-Rao bound of the Gaussian part of the channel
 (sigma(d) at the true geometry): RMSE / CRLB shows how far bias, NLOS and multipath push ULS
-from the Gaussian ideal.
+from the Gaussian ideal. Next to them, the RMS of the causal bound of an estimator that fuses
+the ranges with the IMU (`filter_position_bound`): with the installation's per-pair biases
+known (``filter``, as an estimator trained on the same installation can learn them) and
+unknown (``filter_nocal``): what no online method, learned or classical, can beat.
 """
 
 from __future__ import annotations
@@ -20,7 +23,7 @@ import pandas as pd
 from nrio.baselines.uls import ULS
 from nrio.data.folder import read_split
 from nrio.evaluation.metrics import frame_errors
-from nrio.geometry.crlb import position_crlb
+from nrio.geometry.crlb import filter_position_bound, position_crlb
 from nrio.sim.generate import Simulator, ensure_dataset, load_scene_config
 from nrio.sim.labels import read_labels, read_range_labels, read_splits
 
@@ -57,7 +60,9 @@ def uls_report(
         frames, ``xyz_median``, RMSE ``xy_valid``, ``xyz_valid`` over the solved frames, and
         ``crlb`` (RMS of the per-frame bound over the well-posed frames, bound < `WELL_POSED`;
         xy for planar scenes, xyz otherwise) with ``ratio`` = ULS RMSE / crlb over the solved,
-        well-posed frames and ``well_posed`` (their fraction).
+        well-posed frames and ``well_posed`` (their fraction); for scenes with an IMU
+        ``filter`` and ``filter_nocal`` (RMS over all frames of the causal xyz bound, the pair
+        biases known / unknown with the simulator's std; `causal_bounds`) and ``filter_z``.
     """
     cfg = load_scene_config(scene)
     ds = ensure_dataset(cfg, root=root, seed=seed)
@@ -82,6 +87,7 @@ def uls_report(
             ).numpy()
         )
     crlb = np.concatenate(crlb)
+    causal = causal_bounds(cfg, ds, names, seed) if not seqs[0].meta.planar else None
     posed = crlb < WELL_POSED
     subsets = {k: np.concatenate([_subsets(lab)[k] for lab in labels]) for k in _subsets(labels[0])}
     rows = []
@@ -115,9 +121,44 @@ def uls_report(
                     if good.any()
                     else float("nan"),
                     "well_posed": float(posed[sel].mean()),
+                    **({k: rms(v[sel]) for k, v in causal.items()} if causal is not None else {}),
                 }
             )
     return rows
+
+
+def causal_bounds(scene, root: Path, names: list[str], seed: int = 0) -> dict[str, np.ndarray]:
+    """Per frame of the sequences ``names`` of a simulated dataset: the xyz (and z) bound of a
+    causal range + IMU estimator, `filter_position_bound` with the simulator's own noise.
+
+    The start position's prior is 1 m in x and y (the first ranges fix them) and, in z, the
+    spread of the train flights' heights: what a learned estimator can know before its first
+    range. Returns ``filter`` (pair biases known), ``filter_nocal`` (unknown, the
+    installation's ``pair_bias_std``) and ``filter_z`` (known), each [sum of T].
+    """
+    cfg = load_scene_config(scene)
+    sim = Simulator(cfg, seed)
+    train = read_split(root, read_splits(root)["train"])
+    z_std = float(np.concatenate([s.gt_at_steps()[:, 2] for s in train]).std()) if train else 1.0
+    out: dict[str, list] = {"filter": [], "filter_nocal": [], "filter_z": []}
+    for seq in read_split(root, names):
+        rl = read_range_labels(root / seq.name)
+        sigma = np.ones(seq.ranges.shape)
+        k, i, j = np.nonzero(seq.mask)
+        sigma[k, i, j] = sim.uwb.sigma_at(rl["true_range"].to_numpy())
+        kw = dict(
+            accel_noise_density=sim.imu.accel_noise_density,
+            accel_bias_random_walk=sim.imu.accel_bias_random_walk,
+            accel_bias_init=sim.imu.accel_bias_init,
+            prior_pos_std=(1.0, 1.0, max(z_std, 1e-3)),
+        )
+        args = (sim.scene.anchors_w, seq.tags_b, seq.gt_at_steps(), seq.t, sigma, seq.mask)
+        known = filter_position_bound(*args, **kw).numpy()
+        unknown = filter_position_bound(*args, pair_bias_std=sim.uwb.pair_bias_std, **kw).numpy()
+        out["filter"].append(np.linalg.norm(known, axis=-1))
+        out["filter_nocal"].append(np.linalg.norm(unknown, axis=-1))
+        out["filter_z"].append(known[:, 2])
+    return {k: np.concatenate(v) for k, v in out.items()}
 
 
 def format_rows(rows: list[dict]) -> str:

@@ -70,4 +70,9 @@ def test_uls_report_splits_inside_and_outside_the_hull(tiny, tmp_path):
     # ... where the geometry is worse: a larger bound (ULS, biased there, may even beat it).
     assert by["outside_hull"]["crlb"] > 3 * by["inside_hull"]["crlb"]
     assert all(np.isfinite(r["crlb"]) and np.isfinite(r["ratio"]) for r in rows)
+    # The causal bound: worse outside the hull, worse again without the pair biases, and
+    # below what ULS reaches frame by frame.
+    assert by["outside_hull"]["filter"] > by["inside_hull"]["filter"]
+    assert all(r["filter_nocal"] > r["filter"] for r in rows)
+    assert by["all"]["filter"] < by["all"]["xyz"]
     assert "outside_hull" in format_rows(rows)
