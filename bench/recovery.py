@@ -66,7 +66,7 @@ def recovery(
         if mode != "graph" and not model.uses_imu:
             continue  # only the IR variants can leave the orientation to the gyro
         model.rotation_correction = mode
-        method = ModelMethod(model, info.get("prior_uls") or {}, start_yaw_deg=off)
+        method = ModelMethod.from_checkpoint_info(model, info, start_yaw_deg=off)
         err, xy, xyz, last_bad = [], [], [], 0.0
         for seq, traj in zip(seqs, method.estimate_many(seqs), strict=True):
             t = seq.t - seq.t[0]

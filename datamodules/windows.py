@@ -13,6 +13,7 @@ from torch.utils.data import DataLoader, Dataset, Sampler
 from torchdata.stateful_dataloader import StatefulDataLoader
 
 from nrio.data.splits import load_splits
+from nrio.lsq.bias import PairBias
 from nrio.training.prepare import IMU_KEYS, STATIC_KEYS, STEP_KEYS, prepare_sequence
 
 
@@ -160,6 +161,10 @@ class WindowDataModule(L.LightningDataModule):
         val_window: steps per validation window (default: ``window``); validation windows do
             not overlap.
         uls: keyword arguments of the least-squares prior (`nrio.lsq.uls.solve_poses`).
+        range_bias: ``"mean"`` / ``"median"``: fit a constant bias per tag-anchor pair on the
+            train split against its ground truth (`nrio.lsq.bias.PairBias`, as ULS-calib) and
+            remove it from every split's ranges before they are prepared (``range_bias`` holds
+            the fitted table; ``sequences`` keep the raw ranges, for the baselines); None: off.
         num_workers: DataLoader workers (0: in the main process, deterministic and cheap here).
         seed: seed of the training shuffle (epoch ``e`` is shuffled by ``(seed, e)`` alone).
 
@@ -178,6 +183,7 @@ class WindowDataModule(L.LightningDataModule):
         uls: Mapping | None = None,
         num_workers: int = 0,
         seed: int = 0,
+        range_bias: str | None = None,
     ):
         super().__init__()
         self.data_cfg = dict(data)
@@ -185,6 +191,8 @@ class WindowDataModule(L.LightningDataModule):
         self.val_window = val_window or window
         self.uls = dict(uls or {})
         self.num_workers, self.seed = num_workers, seed
+        self.range_bias_estimator = range_bias
+        self.range_bias: PairBias | None = None
         self.sequences: dict[str, list] = {}
         self.prepared: dict[str, list[dict[str, Tensor]]] = {}
 
@@ -197,9 +205,14 @@ class WindowDataModule(L.LightningDataModule):
                 missing = [s.name for s in seqs if not s.has_gt]
                 if missing:
                     raise ValueError(f"{split} sequences without ground truth: {missing}")
-            self.prepared[split] = [prepare_sequence(s, self.uls) for s in seqs]
-        if not self.prepared["train"]:
+        if not self.sequences.get("train"):
             raise ValueError("data.train is empty: nothing to train on")
+        if self.range_bias_estimator:
+            self.range_bias = PairBias(self.range_bias_estimator).fit(self.sequences["train"])
+        for split, seqs in self.sequences.items():
+            self.prepared[split] = [
+                prepare_sequence(s, self.uls, range_bias=self.range_bias) for s in seqs
+            ]
 
     def train_dataloader(self) -> StatefulDataLoader:
         ds = WindowDataset(self.prepared["train"], self.window, self.stride)

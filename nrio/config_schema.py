@@ -100,7 +100,10 @@ def section_schemas() -> dict[str, tuple[type, bool]]:
     from nrio.training.module import NRIOModule
 
     windows = schema_from_signature(
-        WindowDataModule.__init__, "WindowsSchema", ("data", "uls", "seed"), CHECKS["windows"]
+        WindowDataModule.__init__,
+        "WindowsSchema",
+        ("data", "uls", "seed", "range_bias"),
+        CHECKS["windows"],
     )
     module = schema_from_signature(
         NRIOModule.__init__,
@@ -137,6 +140,9 @@ class TrainerSchema:
     max_epochs: int | None = _f(10, _EPOCHS)
 
 
+_RANGE_BIAS = ("null, 'mean' or 'median'", lambda v: v in ("mean", "median"))
+
+
 @dataclass
 class TopSchema:
     """Top-level scalar keys."""
@@ -144,6 +150,7 @@ class TopSchema:
     seed: int = 0
     threads: int | None = _f(None, _POSITIVE)
     ckpt_path: str | None = None
+    range_bias: str | None = _f(None, _RANGE_BIAS)
 
 
 def validate_config(cfg: DictConfig | Mapping) -> None:

@@ -28,6 +28,7 @@ from hydra.utils import instantiate
 
 from nrio.data.sequence import Meta
 from nrio.geometry.nominal import NominalFrameTracker, anchor_plane
+from nrio.lsq.bias import PairBias
 from nrio.lsq.frame import FrameSolver, _matrix_to_quat, _quat_to_matrix
 from nrio.lsq.uls import (
     MIRROR_THRESHOLD,
@@ -80,6 +81,9 @@ class Localizer:
         max_imu_gap: integration weight cap of one IMU sample (as `imu_per_step`).
         uls_solver: ``"frame"`` (numpy, default) or ``"torch"`` (`solve_poses` on one frame;
             same results to the solver tolerance, several times slower).
+        range_bias: [M, A] bias (m) removed from every range before the model reads it, for a
+            model trained with ``range_bias`` (`from_checkpoint` builds it from the
+            checkpoint's table and the tag and anchor ids).
     """
 
     def __init__(
@@ -94,11 +98,18 @@ class Localizer:
         first_step_dt: float | None = None,
         max_imu_gap: float = 0.1,
         uls_solver: str = "frame",
+        range_bias: np.ndarray | None = None,
     ):
         self.model = model.eval()
         self.anchors_w = np.asarray(anchors_w, dtype=np.float64)
         self.tags_b = np.asarray(tags_b, dtype=np.float64)
         self.planar, self.height = bool(planar), height
+        shape = (len(self.tags_b), len(self.anchors_w))
+        self.range_bias = None if range_bias is None else np.asarray(range_bias, np.float64)
+        if self.range_bias is not None and self.range_bias.shape != shape:
+            raise ValueError(
+                f"range_bias must be [tags, anchors] = {shape}, got {self.range_bias.shape}"
+            )
         self.uls = dict(uls or {})
         if self.uls.get("side") is None:
             self.uls["side"] = Meta(body_side=body_side).side
@@ -127,9 +138,24 @@ class Localizer:
         self.reset()
 
     @classmethod
-    def from_checkpoint(cls, path: str | Path, anchors_w, tags_b, **kw) -> Localizer:
+    def from_checkpoint(
+        cls, path: str | Path, anchors_w, tags_b, tag_ids=None, anchor_ids=None, **kw
+    ) -> Localizer:
+        """A trained checkpoint as a Localizer. ``tag_ids`` / ``anchor_ids`` (in the order of
+        ``tags_b`` / ``anchors_w``) are needed by a model trained with ``range_bias``: its
+        per-pair biases are looked up by them."""
         model, info = load_model(path)
         kw.setdefault("uls", info.get("prior_uls") or {})
+        bias = PairBias.from_records(info.get("range_bias"))
+        if bias is not None and "range_bias" not in kw:
+            if tag_ids is None or anchor_ids is None:
+                raise ValueError(
+                    f"{path}: the model was trained on ranges corrected per tag-anchor pair "
+                    "(range_bias); pass tag_ids and anchor_ids to look its biases up"
+                )
+            if len(tag_ids) != len(tags_b) or len(anchor_ids) != len(anchors_w):
+                raise ValueError("tag_ids / anchor_ids must match tags_b / anchors_w in length")
+            kw["range_bias"] = bias.table_for(list(tag_ids), list(anchor_ids))
         return cls(model, anchors_w, tags_b, **kw)
 
     def reset(self) -> None:
@@ -165,6 +191,8 @@ class Localizer:
         shape = (len(self.tags_b), len(self.anchors_w))
         if ranges.shape != shape or mask.shape != shape:
             raise ValueError(f"ranges and mask must be [tags, anchors] = {shape}")
+        if self.range_bias is not None:
+            ranges = ranges - self.range_bias
         ranges = np.where(mask, ranges, 0.0)
         f = self.dtype
         c, Rn = self._tracker.update(mask.any(axis=0))

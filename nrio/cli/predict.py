@@ -40,7 +40,7 @@ def run(cfg: DictConfig, out_dir: Path) -> dict[str, float]:
     if not splits:
         raise ValueError(f"nothing to predict: data.{'/'.join(cfg.splits)} is empty")
     data = load_splits(cfg.data, tuple(splits))
-    method = ModelMethod(model, info.get("prior_uls") or {})
+    method = ModelMethod.from_checkpoint_info(model, info)
     metrics, trajectories = evaluate_method(
         method, data, out_dir=out_dir, warmup=False, data_root=cfg.data.get("root")
     )

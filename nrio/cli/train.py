@@ -72,6 +72,7 @@ def build(cfg: DictConfig):
         data=OmegaConf.to_container(cfg.data, resolve=True),
         uls=OmegaConf.to_container(cfg.prior_uls, resolve=True),
         seed=cfg.seed,
+        range_bias=cfg.get("range_bias"),
         **cfg.windows,
     )
     model = instantiate(cfg.model)
@@ -128,6 +129,8 @@ def run(cfg: DictConfig, run_dir: Path) -> dict[str, float]:
         module.model, cfg.evaluate.get("rotation_correction"), "evaluate.rotation_correction"
     )
     dm.setup()
+    # the fitted pair biases travel with the checkpoints (nrio-predict, Localizer)
+    module.config["range_bias"] = dm.range_bias.to_records() if dm.range_bias else None
     ckpt_path = cfg.ckpt_path
     if ckpt_path == "last":  # the newest checkpoint that loads (a corrupt one is skipped)
         found = newest_valid_checkpoint(run_dir / "checkpoints")
@@ -152,7 +155,11 @@ def run(cfg: DictConfig, run_dir: Path) -> dict[str, float]:
         module.model.rotation_correction = eval_rotation
         log.info("online passes with rotation_correction=%s", eval_rotation)
     metrics, _ = evaluate_method(
-        ModelMethod(module.model, OmegaConf.to_container(cfg.prior_uls, resolve=True)),
+        ModelMethod(
+            module.model,
+            OmegaConf.to_container(cfg.prior_uls, resolve=True),
+            range_bias=dm.range_bias,
+        ),
         splits,
         out_dir=run_dir,
         warmup=False,

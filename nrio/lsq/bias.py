@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import warnings
 
 import numpy as np
@@ -46,18 +47,23 @@ class PairBias:
 
     def table(self, seq: Sequence) -> np.ndarray:
         """Bias [M, A] for the tags and anchors of ``seq`` (0 for pairs never seen in fit)."""
-        out = np.zeros((seq.num_tags, seq.num_anchors))
+        return self.table_for(seq.tag_ids, seq.anchor_ids, seq.mask.any(axis=0), seq.name)
+
+    def table_for(self, tag_ids, anchor_ids, used=None, where: str = "") -> np.ndarray:
+        """Bias [M, A] for these tag and anchor ids (0 for pairs never seen in fit, with a
+        warning for those that ``used`` [M, A] marks as measured; default: all)."""
+        out = np.zeros((len(tag_ids), len(anchor_ids)))
         unseen = []
-        for i, tag in enumerate(seq.tag_ids):
-            for j, anchor in enumerate(seq.anchor_ids):
+        for i, tag in enumerate(tag_ids):
+            for j, anchor in enumerate(anchor_ids):
                 if (tag, anchor) in self.bias:
                     out[i, j] = self.bias[(tag, anchor)]
-                elif seq.mask[:, i, j].any():
+                elif used is None or used[i, j]:
                     unseen.append((tag, anchor))
         if unseen:
             warnings.warn(
-                f"sequence {seq.name!r}: no fitted bias for {len(unseen)} tag-anchor pair(s) "
-                f"(e.g. {unseen[0]}); using 0 for them",
+                f"{f'sequence {where!r}: ' if where else ''}no fitted bias for {len(unseen)} "
+                f"tag-anchor pair(s) (e.g. {unseen[0]}); using 0 for them",
                 stacklevel=2,
             )
         return out
@@ -65,3 +71,23 @@ class PairBias:
     def correct(self, seq: Sequence) -> np.ndarray:
         """Ranges [T, M, A] with the bias removed (still 0 where not measured)."""
         return np.where(seq.mask, seq.ranges - self.table(seq)[None], 0.0)
+
+    def corrected(self, seq: Sequence) -> Sequence:
+        """A copy of ``seq`` whose ranges have the bias removed."""
+        return dataclasses.replace(seq, ranges=self.correct(seq))
+
+    def to_records(self) -> list[list]:
+        """``[[tag_id, anchor_id, bias], ...]``: plain data for a checkpoint."""
+        return [[t, a, b] for (t, a), b in sorted(self.bias.items())]
+
+    @classmethod
+    def from_records(cls, records, estimator: str = "mean") -> PairBias | None:
+        """The inverse of `to_records` (None for None: no correction)."""
+        if records is None:
+            return None
+        out = cls(estimator)
+        try:
+            out.bias = {(str(t), str(a)): float(b) for t, a, b in records}
+        except (TypeError, ValueError) as e:
+            raise ValueError(f"range_bias: expected [[tag_id, anchor_id, bias], ...]: {e}") from e
+        return out

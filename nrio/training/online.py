@@ -14,6 +14,7 @@ import torch
 from nrio.data.sequence import Sequence
 from nrio.data.trajectory import Trajectory
 from nrio.geometry.rotations import pr_to_poses, yaw_rotmat
+from nrio.lsq.bias import PairBias
 from nrio.models.fusion import STATIC_INPUTS, RangingOdometry
 from nrio.training.prepare import first_valid_uls, prepare_sequence
 
@@ -134,10 +135,24 @@ class ModelMethod:
         uls: dict | None = None,
         name: str | None = None,
         start_yaw_deg: float = 0.0,
+        range_bias: PairBias | None = None,
     ):
-        """``start_yaw_deg``: turn every start pose by this yaw (default 0: the ULS pose)."""
+        """``start_yaw_deg``: turn every start pose by this yaw (default 0: the ULS pose);
+        ``range_bias``: the pair biases the model was trained to read its ranges without."""
         self.model, self.uls, self.name = model, dict(uls or {}), name or model.name
         self.start_yaw_deg = float(start_yaw_deg)
+        self.range_bias = range_bias
+
+    @classmethod
+    def from_checkpoint_info(cls, model: RangingOdometry, info: dict, **kw) -> ModelMethod:
+        """A loaded checkpoint (`load_model`) with the inputs it was trained on: its ULS prior
+        options and, if it has one, its range-bias table."""
+        return cls(
+            model,
+            info.get("prior_uls") or {},
+            range_bias=PairBias.from_records(info.get("range_bias")),
+            **kw,
+        )
 
     def fit(self, train):
         return self
@@ -147,7 +162,7 @@ class ModelMethod:
 
     def estimate_many(self, seqs: list[Sequence]) -> list[Trajectory]:
         """All sequences in one batched online pass (`run_online_many`)."""
-        preps = [prepare_sequence(s, self.uls) for s in seqs]
+        preps = [prepare_sequence(s, self.uls, range_bias=self.range_bias) for s in seqs]
         return [
             Trajectory(s.t, poses, valid)
             for s, (poses, valid) in zip(

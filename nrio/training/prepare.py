@@ -9,6 +9,7 @@ from torch import Tensor
 
 from nrio.data.sequence import Sequence
 from nrio.geometry.nominal import nominal_frames
+from nrio.lsq.bias import PairBias
 from nrio.lsq.uls import solve_poses, solve_sequence
 
 STEP_KEYS = (
@@ -32,15 +33,23 @@ STATIC_KEYS = ("anchors_w", "tags_b", "tag_valid", "planar", "height", "side", "
 
 
 def prepare_sequence(
-    seq: Sequence, uls: dict | None = None, dtype: torch.dtype = torch.float32
+    seq: Sequence,
+    uls: dict | None = None,
+    dtype: torch.dtype = torch.float32,
+    *,
+    range_bias: PairBias | None = None,
 ) -> dict[str, Tensor]:
     """Tensors of one sequence: per step [T, ...] (STEP_KEYS) and static ones (STATIC_KEYS).
 
     Args:
         uls: keyword arguments of `solve_poses` for the least-squares prior (default: the
             paper's squared residual).
+        range_bias: per tag-anchor pair biases removed from the ranges before anything reads
+            them (the ULS prior included): the ``range_bias`` option of ``nrio-train``.
     """
     uls = dict(uls or {})
+    if range_bias is not None:
+        seq = range_bias.corrected(seq)
     in_range = seq.mask.any(axis=1)  # [T, A]
     center, rot = nominal_frames(seq.anchors_w, in_range)
     res = solve_sequence(seq, **uls)

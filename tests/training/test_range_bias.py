@@ -1,0 +1,134 @@
+"""``range_bias``: per tag-anchor pair biases fitted on the train split and removed from every
+range the models read, in training, the online passes, nrio-predict and the Localizer."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+
+from nrio.cli import predict, train
+from nrio.config import config_dir
+from nrio.config_schema import ConfigError
+from nrio.data.folder import read_sequence, write_sequence
+from nrio.data.synthetic import make_sequence
+from nrio.localizer import Localizer, load_model
+from nrio.lsq.bias import PairBias
+from nrio.training.online import run_online
+from nrio.training.prepare import prepare_sequence, step_durations
+
+# the installation's constant bias per pair (m), the same in every sequence, as real hardware
+BIAS = 0.05 + 0.25 * np.random.default_rng(7).random((3, 6))
+
+
+def _biased(seed: int, name: str):
+    seq = make_sequence(T=80, planar=False, noise=0.01, seed=seed, name=name, with_imu=True)
+    seq.imu[:, 2] += 9.81
+    assert seq.ranges.shape[1:] == BIAS.shape
+    return dataclasses.replace(seq, ranges=np.where(seq.mask, seq.ranges + BIAS, 0.0))
+
+
+def _overrides(root: Path, *extra: str) -> list[str]:
+    return [
+        "data=folder",
+        f"data.root={root}",
+        "data.train=[a]",
+        "data.val=[b]",
+        "data.test=[c]",
+        "model=ir_ulsg",
+        "model.inertial.hidden=8",
+        "model.inertial.channels=8",
+        "debug=smoke",
+        "baselines={}",
+        *extra,
+    ]
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    root = tmp_path_factory.mktemp("biased")
+    for i, name in enumerate(("a", "b", "c")):
+        write_sequence(_biased(i, name), root / name)
+    run_dir = tmp_path_factory.mktemp("run")
+    with initialize_config_dir(config_dir=config_dir(), version_base="1.3"):
+        cfg = compose("train", overrides=_overrides(root, "range_bias=mean"))
+    metrics = train.run(cfg, run_dir)
+    return root, run_dir, metrics
+
+
+def test_pair_bias_records_round_trip_and_correct_a_copy():
+    seq = _biased(0, "a")
+    bias = PairBias("mean").fit([seq])
+    np.testing.assert_allclose(bias.table(seq), BIAS, atol=0.01)
+    back = PairBias.from_records(bias.to_records())
+    np.testing.assert_array_equal(back.table(seq), bias.table(seq))
+    fixed = bias.corrected(seq)
+    assert fixed is not seq and np.abs(seq.ranges - fixed.ranges).max() > 0.05
+    np.testing.assert_array_equal(fixed.ranges[~seq.mask], 0.0)
+    assert PairBias.from_records(None) is None
+    with pytest.raises(ValueError, match="range_bias"):
+        PairBias.from_records([["t0", "a0"]])
+    with pytest.warns(UserWarning, match="no fitted bias"):
+        table = bias.table_for(["t0", "new_tag"], seq.anchor_ids)
+    assert (table[1] == 0).all()
+
+
+def test_prepared_ranges_and_uls_prior_read_the_corrected_ranges():
+    seq = _biased(0, "a")
+    bias = PairBias("mean").fit([seq])
+    raw, fixed = prepare_sequence(seq), prepare_sequence(seq, range_bias=bias)
+    diff = (raw["ranges"] - fixed["ranges"]).double().numpy()
+    np.testing.assert_allclose(
+        diff[seq.mask], np.broadcast_to(bias.table(seq), diff.shape)[seq.mask], atol=1e-5
+    )
+    gt = torch.from_numpy(seq.gt_at_steps()[:, :3]).float()
+    err = lambda p: (p["uls_pos_w"][:, :3].float() - gt).norm(dim=-1).mean()  # noqa: E731
+    assert err(fixed) < 0.5 * err(raw)  # the ULS prior too sees unbiased ranges
+
+
+def test_the_checkpoint_carries_the_table_and_predict_applies_it(trained, tmp_path):
+    root, run_dir, metrics = trained
+    ckpt = run_dir / "checkpoints" / "last.ckpt"
+    _, info = load_model(ckpt)
+    table = PairBias.from_records(info["range_bias"]).table(read_sequence(root / "a"))
+    np.testing.assert_allclose(table, BIAS, atol=0.01)
+    with initialize_config_dir(config_dir=config_dir(), version_base="1.3"):
+        cfg = compose("predict", overrides=[f"ckpt={ckpt}", f"data.root={root}", "data.test=[c]"])
+    again = predict.run(cfg, tmp_path)
+    assert json.loads((run_dir / "metrics.json").read_text())["ir_ulsg/test/ape_xyz_rmse"] == (
+        pytest.approx(again["ir_ulsg/test/ape_xyz_rmse"], abs=1e-6)
+    )
+
+
+def test_localizer_needs_the_ids_and_then_streams_the_offline_poses(trained):
+    root, run_dir, _ = trained
+    ckpt = run_dir / "checkpoints" / "last.ckpt"
+    seq = read_sequence(root / "c")
+    with pytest.raises(ValueError, match="tag_ids and anchor_ids"):
+        Localizer.from_checkpoint(ckpt, seq.anchors_w, seq.tags_b)
+    model, info = load_model(ckpt)
+    bias = PairBias.from_records(info["range_bias"])
+    offline, _ = run_online(model, prepare_sequence(seq, info["prior_uls"], range_bias=bias))
+    dt = step_durations(seq.t)
+    loc = Localizer.from_checkpoint(
+        ckpt, seq.anchors_w, seq.tags_b, seq.tag_ids, seq.anchor_ids, first_step_dt=dt[0]
+    )
+    poses = []
+    for k, t in enumerate(seq.t):
+        lo = seq.t[k - 1] if k else t - dt[0]
+        sel = (seq.imu_t > lo) & (seq.imu_t <= t)
+        ranges = np.where(seq.mask[k], seq.ranges[k], np.nan)
+        poses.append(loc.step(t, ranges, imu_t=seq.imu_t[sel], imu=seq.imu[sel]))
+    np.testing.assert_allclose(np.array(poses), offline, atol=2e-4)
+
+
+def test_a_bad_value_names_the_key(tmp_path):
+    with initialize_config_dir(config_dir=config_dir(), version_base="1.3"):
+        cfg = compose("train", overrides=_overrides(tmp_path, "range_bias=median_of_means"))
+    with pytest.raises(ConfigError, match="range_bias"):
+        train.run(cfg, tmp_path / "run")
