@@ -81,16 +81,23 @@ def test_localizer_streams_the_same_poses_as_the_offline_pass(trained):
     model, info = load_model(ckpt)
     assert model.name == "ir_ulsg" and model.uses_imu
     offline, _ = run_online(model, prepare_sequence(seq, info["prior_uls"]))
+    loc = Localizer.from_checkpoint(
+        ckpt, seq.anchors_w, seq.tags_b, first_step_dt=step_durations(seq.t)[0]
+    )
+    np.testing.assert_allclose(stream(loc, seq), offline, atol=2e-4)
+    assert loc.valid
+
+
+def stream(loc: Localizer, seq) -> np.ndarray:
+    """The poses [T, 7] of ``loc`` fed ``seq`` one step at a time, with its IMU samples."""
     dt = step_durations(seq.t)
-    loc = Localizer.from_checkpoint(ckpt, seq.anchors_w, seq.tags_b, first_step_dt=dt[0])
     poses = []
     for k, t in enumerate(seq.t):
         lo = seq.t[k - 1] if k else t - dt[0]
         sel = (seq.imu_t > lo) & (seq.imu_t <= t)
         ranges = np.where(seq.mask[k], seq.ranges[k], np.nan)
         poses.append(loc.step(t, ranges, imu_t=seq.imu_t[sel], imu=seq.imu[sel]))
-    assert loc.valid
-    np.testing.assert_allclose(np.array(poses), offline, atol=2e-4)
+    return np.array(poses)
 
 
 def test_localizer_rejects_wrong_shapes(trained):

@@ -21,6 +21,7 @@ from nrio.localizer import Localizer, load_model
 from nrio.lsq.bias import PairBias
 from nrio.training.online import run_online
 from nrio.training.prepare import prepare_sequence, step_durations
+from tests.training.test_localizer_predict import _train_overrides, stream
 
 # the installation's constant bias per pair (m), the same in every sequence, as real hardware
 BIAS = 0.05 + 0.25 * np.random.default_rng(7).random((3, 6))
@@ -34,19 +35,7 @@ def _biased(seed: int, name: str):
 
 
 def _overrides(root: Path, *extra: str) -> list[str]:
-    return [
-        "data=folder",
-        f"data.root={root}",
-        "data.train=[a]",
-        "data.val=[b]",
-        "data.test=[c]",
-        "model=ir_ulsg",
-        "model.inertial.hidden=8",
-        "model.inertial.channels=8",
-        "debug=smoke",
-        "baselines={}",
-        *extra,
-    ]
+    return [*_train_overrides(root), *extra]
 
 
 @pytest.fixture(scope="module")
@@ -114,17 +103,15 @@ def test_localizer_needs_the_ids_and_then_streams_the_offline_poses(trained):
     model, info = load_model(ckpt)
     bias = PairBias.from_records(info["range_bias"])
     offline, _ = run_online(model, prepare_sequence(seq, info["prior_uls"], range_bias=bias))
-    dt = step_durations(seq.t)
     loc = Localizer.from_checkpoint(
-        ckpt, seq.anchors_w, seq.tags_b, seq.tag_ids, seq.anchor_ids, first_step_dt=dt[0]
+        ckpt,
+        seq.anchors_w,
+        seq.tags_b,
+        seq.tag_ids,
+        seq.anchor_ids,
+        first_step_dt=step_durations(seq.t)[0],
     )
-    poses = []
-    for k, t in enumerate(seq.t):
-        lo = seq.t[k - 1] if k else t - dt[0]
-        sel = (seq.imu_t > lo) & (seq.imu_t <= t)
-        ranges = np.where(seq.mask[k], seq.ranges[k], np.nan)
-        poses.append(loc.step(t, ranges, imu_t=seq.imu_t[sel], imu=seq.imu[sel]))
-    np.testing.assert_allclose(np.array(poses), offline, atol=2e-4)
+    np.testing.assert_allclose(stream(loc, seq), offline, atol=2e-4)
 
 
 def test_a_bad_value_names_the_key(tmp_path):
