@@ -4,6 +4,7 @@
 #   nrio-train experiment=outdoor model=ug|ulsg|ir_ug|ir_ulsg
 defaults:
   - /method@baselines.eskf: eskf   # the classical UWB+IMU peer (docs/eskf.md)
+  - /method@baselines.eskf_calib: eskf_calib   # ... on ranges corrected per pair
   - override /data: sim_outdoor
   - override /model: ir_ulsg
 windows:

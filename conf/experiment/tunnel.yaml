@@ -5,6 +5,7 @@
 #   nrio-train experiment=tunnel model=ug|ulsg|ir_ug|ir_ulsg
 defaults:
   - /method@baselines.eskf: eskf   # the classical UWB+IMU peer (docs/eskf.md)
+  - /method@baselines.eskf_calib: eskf_calib   # ... on ranges corrected per pair
   - override /data: sim_tunnel
   - override /model: ir_ulsg
 windows:

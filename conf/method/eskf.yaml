@@ -14,6 +14,7 @@ range_sigma: 0.1          # m: LOS noise 0.05 and the spread of the pair biases 
 range_sigma_per_m: 0.003  # m/m, std growing with distance: sqrt(sigma^2 + (k d)^2)
 range_bias: 0.1           # m, subtracted from every range (the simulator's mean pair bias)
 learn_bias: true          # with range_noise=learned: fit the constant bias too (else 0)
+pair_bias: null           # mean | median: ranges minus a per tag-anchor pair bias fitted on data.train (ESKF-calib)
 gate_prob: 0.99           # chi-square (1 dof) gate per range on its normalized innovation; null: off
 huber: 1.5                # Huber threshold on the normalized innovation; null: Gaussian update
 update: batch             # batch (gate at the prior, one information-form fusion) | sequential

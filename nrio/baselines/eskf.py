@@ -48,6 +48,7 @@ from nrio.baselines.uls import ULS
 from nrio.data.sequence import Sequence
 from nrio.data.trajectory import Trajectory
 from nrio.geometry.poses import tag_positions_w
+from nrio.lsq.bias import PairBias
 from nrio.lsq.frame import rotvec_to_matrix
 
 log = logging.getLogger("nrio.eskf")
@@ -491,6 +492,9 @@ class ESKF:
         min_ranges_lockout: ranges a step needs for its rejection to count towards a lock-out.
         planar_sigma: m, std of the known-height pseudo-measurement of planar sequences.
         uls: options of the ULS solver used to initialise (``nrio.baselines.uls.ULS``).
+        pair_bias: ``mean`` / ``median``: remove a constant bias per tag-anchor pair fitted on
+            the training split (`nrio.lsq.bias.PairBias`, as ULS-calib) from every range, the
+            ULS start included, before the noise is learned or the filter runs; None: off.
     """
 
     def __init__(
@@ -511,6 +515,7 @@ class ESKF:
         min_ranges_lockout: int = 4,
         planar_sigma: float = 0.01,
         uls: dict | None = None,
+        pair_bias: str | None = None,
     ):
         if range_noise not in RANGE_NOISE:
             raise ValueError(f"eskf: range_noise {range_noise!r} not in {RANGE_NOISE}")
@@ -530,13 +535,17 @@ class ESKF:
         self.min_ranges_lockout = int(min_ranges_lockout)
         self.planar_sigma = float(planar_sigma)
         self.uls = ULS(name="uls", **dict(uls or {"residual": "range"}))
-        self.fitted = range_noise == "config"
+        self.pair_bias = PairBias(pair_bias) if pair_bias else None
+        self.fitted = range_noise == "config" and self.pair_bias is None
 
     @property
     def needs_training(self) -> bool:
-        return self.range_noise == "learned"
+        return self.range_noise == "learned" or self.pair_bias is not None
 
     def fit(self, train: list[Sequence]) -> ESKF:
+        if self.pair_bias is not None:
+            self.pair_bias.fit(train)
+            train = [self.pair_bias.corrected(s) for s in train]
         if self.range_noise == "learned":
             res, dist = range_residuals(train)
             self.noise = fit_range_noise(res, dist, fit_bias=self.learn_bias)
@@ -554,6 +563,8 @@ class ESKF:
     def estimate(self, seq: Sequence) -> Trajectory:
         if not self.fitted:
             raise RuntimeError(f"{self.name}: call fit() on the training sequences first")
+        if self.pair_bias is not None:
+            seq = self.pair_bias.corrected(seq)
         prep = prepare(seq)  # raises ValueError without IMU
         uls = self.uls.estimate(seq)
         T = len(seq.t)

@@ -28,6 +28,7 @@ from nrio.cli.eval import run
 from nrio.config import config_dir
 from nrio.data.folder import write_sequence
 from nrio.evaluation.metrics import frame_errors
+from nrio.lsq.bias import PairBias
 from nrio.sim.generate import Simulator, load_scene_config
 
 torch.set_num_threads(1)
@@ -38,12 +39,12 @@ def rmse(x):
 
 
 @cache
-def outdoor(duration: float = 20.0):
+def outdoor(duration: float = 20.0, split: str = "test"):
     """A short outdoor flight (full channel: pair biases, multipath, packet loss)."""
     cfg = load_scene_config(
         "outdoor", {"splits": {s: {"count": 1, "duration": duration} for s in ("train", "test")}}
     )
-    return Simulator(cfg, seed=0).sequence("test", 0).sequence
+    return Simulator(cfg, seed=0).sequence(split, 0).sequence
 
 
 def with_ranges(seq, ranges=None, mask=None):
@@ -170,6 +171,26 @@ def test_learned_range_noise_recovers_sigma_and_bias():
     assert n.sigma_per_m == pytest.approx(0.004, abs=0.001)
     m = ESKF(range_noise="learned").fit([outdoor()])
     assert 0.03 < m.noise.sigma < 0.2 and 0.0 < m.noise.bias < 0.3
+
+
+def test_pair_biases_are_fitted_on_the_train_split_and_removed_before_filtering():
+    """``pair_bias``: the same filter as one learned and run on ranges corrected by hand with
+    `PairBias` (ULS start included); the common bias is gone with the pair biases. (Outdoors,
+    on the 8 decision flights, xyz 0.469 -> 0.377 m: docs/eskf.md.)"""
+    train, test = outdoor(20.0, "train"), outdoor(20.0)
+    calib = ESKF(range_noise="learned", pair_bias="mean")
+    assert calib.needs_training
+    with pytest.raises(RuntimeError, match="fit"):
+        calib.estimate(test)
+    calib.fit([train])
+    bias = PairBias("mean").fit([train])
+    by_hand = ESKF(range_noise="learned").fit([bias.corrected(train)])
+    np.testing.assert_array_equal(
+        calib.estimate(test).poses, by_hand.estimate(bias.corrected(test)).poses
+    )
+    plain = ESKF(range_noise="learned").fit([train])
+    assert abs(calib.noise.bias) < 0.2 * plain.noise.bias
+    assert not np.array_equal(calib.estimate(test).poses, plain.estimate(test).poses)
 
 
 def test_nees_is_consistent_on_gaussian_data():
