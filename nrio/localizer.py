@@ -12,6 +12,10 @@ samples since the previous step, then one `RangingOdometry.step`. The same input
 poses as `run_online` (tested). Until ULS first solves a frame there is no estimate to start
 from: `step` returns the ULS pose and `valid` is False.
 
+A model trained with ``range_bias`` (ranges corrected per tag-anchor pair) needs the ids of the
+tags and anchors, in the order of ``tags_b`` / ``anchors_w``, to look its biases up:
+``Localizer.from_checkpoint(ckpt, anchors_w, tags_b, tag_ids, anchor_ids)``.
+
 The one-frame ULS runs in numpy (`nrio.lsq.frame.FrameSolver` from the linear initialisation
 of `solve_poses`, ported in `linear_init`): `solve_poses` is built for many frames, and on one
 frame its per-call torch overhead was most of a step (``uls_solver="torch"`` keeps it).
