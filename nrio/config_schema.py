@@ -141,6 +141,7 @@ class TrainerSchema:
 
 
 _RANGE_BIAS = ("null, 'mean' or 'median'", lambda v: v in ("mean", "median"))
+_IR_ROTATION = ("null, 'graph', 'none' or 'ranging'", lambda v: v in ("graph", "none", "ranging"))
 
 
 @dataclass
@@ -151,6 +152,7 @@ class TopSchema:
     threads: int | None = _f(None, _POSITIVE)
     ckpt_path: str | None = None
     range_bias: str | None = _f(None, _RANGE_BIAS)
+    ir_rotation_correction: str | None = _f(None, _IR_ROTATION)
 
 
 def validate_config(cfg: DictConfig | Mapping) -> None:

@@ -9,6 +9,10 @@ velocity_gain: 0.2   # initial gain of the velocity correction (learned; see fus
 bias_gain: 0.02      # initial gain of the accelerometer-bias correction (learned)
 max_speed: 20.0      # m/s, bound on the carried velocity
 max_accel_bias: 1.0  # m/s^2 per axis, bound on the carried accelerometer bias
+# The IR variants' orientation: graph (the paper's: the graph's rotation output), none, or
+# ranging; the top-level key ir_rotation_correction sets it for the IR variants alone (a sweep
+# over all four variants: +ir_rotation_correction=ranging); model.rotation_correction=... wins.
+rotation_correction: ${oc.select:ir_rotation_correction,graph}
 # rotation_correction=ranging: each step turns the yaw by heading_gain x the Gauss-Newton yaw
 # step of the range residuals through the tags' lever arms (fusion.py)
 heading_gain: 0.05      # fraction of the per-frame yaw step applied per step

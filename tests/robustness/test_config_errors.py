@@ -63,6 +63,9 @@ def test_unknown_keys_are_rejected_by_hydra_struct_mode(override):
         ("threads=0", "threads", "> 0"),
         ("threads=2", None, None),
         ("ckpt_path=3", "ckpt_path", "string"),
+        ("range_bias=max", "range_bias", "'mean' or 'median'"),
+        ("range_bias=mean", None, None),
+        ("+ir_rotation_correction=yaw", "ir_rotation_correction", "'ranging'"),
     ],
 )
 def test_bad_values_fail_with_the_key_named(override, key, word):
@@ -73,6 +76,21 @@ def test_bad_values_fail_with_the_key_named(override, key, word):
     with pytest.raises(ConfigError) as e:
         validate_config(cfg)
     assert e.value.key == key and str(e.value).startswith(key + ":") and word in str(e.value)
+
+
+@pytest.mark.parametrize(
+    "model, expected", [("ir_ulsg", "ranging"), ("ir_ug", "ranging"), ("ug", "graph")]
+)
+def test_one_key_sets_the_ir_variants_orientation(model, expected):
+    """``ir_rotation_correction=ranging`` reaches the IR variants only (a sweep over all four
+    variants can take it); an explicit ``model.rotation_correction`` wins; without it the
+    graph's rotation stays."""
+    ranging = ["experiment=outdoor", f"model={model}", "+ir_rotation_correction=ranging"]
+    assert _compose(ranging).model.rotation_correction == expected
+    assert _compose(["experiment=outdoor", f"model={model}"]).model.rotation_correction == "graph"
+    if model != "ug":
+        cfg = _compose([*ranging, "model.rotation_correction=none"])
+        assert cfg.model.rotation_correction == "none"
 
 
 def test_config_error_is_a_value_error():
