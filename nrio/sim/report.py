@@ -70,12 +70,9 @@ def uls_report(
     seqs = read_split(ds, names)
     labels = [read_labels(ds / n) for n in names]
     sim = Simulator(cfg, seed)  # the true anchors and the channel's sigma(d)
+    sigmas = [channel_sigma(sim, ds, seq) for seq in seqs]
     crlb = []
-    for seq, n in zip(seqs, names, strict=True):
-        rl = read_range_labels(ds / n)
-        sigma = np.ones(seq.ranges.shape)
-        k, i, j = np.nonzero(seq.mask)
-        sigma[k, i, j] = sim.uwb.sigma_at(rl["true_range"].to_numpy())
+    for seq, sigma in zip(seqs, sigmas, strict=True):
         crlb.append(
             position_crlb(
                 sim.scene.anchors_w,
@@ -87,7 +84,7 @@ def uls_report(
             ).numpy()
         )
     crlb = np.concatenate(crlb)
-    causal = causal_bounds(cfg, ds, names, seed) if not seqs[0].meta.planar else None
+    causal = causal_bounds(sim, ds, seqs, sigmas) if not seqs[0].meta.planar else None
     posed = crlb < WELL_POSED
     subsets = {k: np.concatenate([_subsets(lab)[k] for lab in labels]) for k in _subsets(labels[0])}
     rows = []
@@ -127,31 +124,36 @@ def uls_report(
     return rows
 
 
-def causal_bounds(scene, root: Path, names: list[str], seed: int = 0) -> dict[str, np.ndarray]:
-    """Per frame of the sequences ``names`` of a simulated dataset: the xyz (and z) bound of a
-    causal range + IMU estimator, `filter_position_bound` with the simulator's own noise.
+def channel_sigma(sim: Simulator, root: Path, seq) -> np.ndarray:
+    """[T, M, A] std of the Gaussian part of the channel, sigma(d) at each measured range's
+    true distance (1 where nothing was measured)."""
+    rl = read_range_labels(root / seq.name)
+    sigma = np.ones(seq.ranges.shape)
+    k, i, j = np.nonzero(seq.mask)
+    sigma[k, i, j] = sim.uwb.sigma_at(rl["true_range"].to_numpy())
+    return sigma
+
+
+def causal_bounds(sim: Simulator, root: Path, seqs, sigmas) -> dict[str, np.ndarray]:
+    """Per frame of the sequences ``seqs`` of a simulated dataset (``sigmas``: their
+    `channel_sigma`): the xyz (and z) bound of a causal range + IMU estimator,
+    `filter_position_bound` with the simulator's own noise.
 
     The start position's prior is 1 m in x and y (the first ranges fix them) and, in z, the
     spread of the train flights' heights: what a learned estimator can know before its first
     range. Returns ``filter`` (pair biases known), ``filter_nocal`` (unknown, the
     installation's ``pair_bias_std``) and ``filter_z`` (known), each [sum of T].
     """
-    cfg = load_scene_config(scene)
-    sim = Simulator(cfg, seed)
     train = read_split(root, read_splits(root)["train"])
     z_std = float(np.concatenate([s.gt_at_steps()[:, 2] for s in train]).std()) if train else 1.0
+    kw = dict(
+        accel_noise_density=sim.imu.accel_noise_density,
+        accel_bias_random_walk=sim.imu.accel_bias_random_walk,
+        accel_bias_init=sim.imu.accel_bias_init,
+        prior_pos_std=(1.0, 1.0, max(z_std, 1e-3)),
+    )
     out: dict[str, list] = {"filter": [], "filter_nocal": [], "filter_z": []}
-    for seq in read_split(root, names):
-        rl = read_range_labels(root / seq.name)
-        sigma = np.ones(seq.ranges.shape)
-        k, i, j = np.nonzero(seq.mask)
-        sigma[k, i, j] = sim.uwb.sigma_at(rl["true_range"].to_numpy())
-        kw = dict(
-            accel_noise_density=sim.imu.accel_noise_density,
-            accel_bias_random_walk=sim.imu.accel_bias_random_walk,
-            accel_bias_init=sim.imu.accel_bias_init,
-            prior_pos_std=(1.0, 1.0, max(z_std, 1e-3)),
-        )
+    for seq, sigma in zip(seqs, sigmas, strict=True):
         args = (sim.scene.anchors_w, seq.tags_b, seq.gt_at_steps(), seq.t, sigma, seq.mask)
         known = filter_position_bound(*args, **kw).numpy()
         unknown = filter_position_bound(*args, pair_bias_std=sim.uwb.pair_bias_std, **kw).numpy()
