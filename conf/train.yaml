@@ -14,6 +14,9 @@ defaults:
   - method@baselines.uls_calib: uls_calib
   - method@baselines.uls_knn: uls_knn
   - experiment: indoor                   # after the baselines: it may switch one off (null)
+  # what an experiment sets for one variant alone (conf/experiment_model/<experiment>_<model>
+  # .yaml, where there is one): e.g. outdoor_ir_ulsg; the command line still wins
+  - optional experiment_model@_global_: ${experiment}_${model}
   - sweep: null                          # sweep=optuna_lr_width: an Optuna search (docs/sweeps.md)
   - debug: null                          # debug=smoke: a tiny run (applied last)
 

@@ -85,11 +85,36 @@ def test_one_key_sets_the_ir_variants_orientation(model, expected):
     """``ir_rotation_correction=ranging`` reaches the IR variants only (a sweep over all four
     variants can take it); an explicit ``model.rotation_correction`` wins; without it the
     graph's rotation stays."""
-    ranging = ["experiment=outdoor", f"model={model}", "+ir_rotation_correction=ranging"]
+    ranging = ["experiment=tunnel", f"model={model}", "+ir_rotation_correction=ranging"]
     assert _compose(ranging).model.rotation_correction == expected
-    assert _compose(["experiment=outdoor", f"model={model}"]).model.rotation_correction == "graph"
+    assert _compose(["experiment=tunnel", f"model={model}"]).model.rotation_correction == "graph"
     if model != "ug":
         cfg = _compose([*ranging, "model.rotation_correction=none"])
+        assert cfg.model.rotation_correction == "none"
+
+
+@pytest.mark.parametrize(
+    "experiment, model, rotation, bias",
+    [
+        ("outdoor", "ir_ulsg", "ranging", "mean"),  # conf/experiment_model/outdoor_ir_ulsg.yaml
+        ("outdoor", "ir_ug", "graph", None),
+        ("outdoor", "ulsg", "graph", None),
+        ("tunnel", "ir_ulsg", "graph", None),
+        ("indoor", "ir_ulsg", "graph", None),
+    ],
+)
+def test_experiment_model_defaults_reach_their_variant_alone(experiment, model, rotation, bias):
+    """conf/experiment_model/<experiment>_<model>.yaml sets what one experiment decided for one
+    variant; the other variants and experiments keep theirs, and the command line wins."""
+    cfg = _compose([f"experiment={experiment}", f"model={model}"])
+    assert cfg.model.get("rotation_correction") == rotation
+    assert cfg.range_bias == bias
+    validate_config(cfg)
+    if (experiment, model) == ("outdoor", "ir_ulsg"):
+        cfg = _compose(["experiment=outdoor", "model=ir_ulsg", "range_bias=null",
+                        "model.rotation_correction=graph"])
+        assert cfg.range_bias is None and cfg.model.rotation_correction == "graph"
+        cfg = _compose(["experiment=outdoor", "model=ir_ulsg", "+ir_rotation_correction=none"])
         assert cfg.model.rotation_correction == "none"
 
 
