@@ -85,9 +85,9 @@ def test_one_key_sets_the_ir_variants_orientation(model, expected):
     """``ir_rotation_correction=ranging`` reaches the IR variants only (a sweep over all four
     variants can take it); an explicit ``model.rotation_correction`` wins; without it the
     graph's rotation stays."""
-    ranging = ["experiment=tunnel", f"model={model}", "+ir_rotation_correction=ranging"]
+    ranging = ["experiment=indoor", f"model={model}", "+ir_rotation_correction=ranging"]
     assert _compose(ranging).model.rotation_correction == expected
-    assert _compose(["experiment=tunnel", f"model={model}"]).model.rotation_correction == "graph"
+    assert _compose(["experiment=indoor", f"model={model}"]).model.rotation_correction == "graph"
     if model != "ug":
         cfg = _compose([*ranging, "model.rotation_correction=none"])
         assert cfg.model.rotation_correction == "none"
@@ -99,7 +99,9 @@ def test_one_key_sets_the_ir_variants_orientation(model, expected):
         ("outdoor", "ir_ulsg", "ranging", "mean"),  # conf/experiment_model/outdoor_ir_ulsg.yaml
         ("outdoor", "ir_ug", "graph", None),
         ("outdoor", "ulsg", "graph", None),
-        ("tunnel", "ir_ulsg", "graph", None),
+        ("tunnel", "ir_ulsg", "ranging", None),  # conf/experiment_model/tunnel_ir_ulsg.yaml
+        ("tunnel", "ir_ug", "ranging", None),  # conf/experiment_model/tunnel_ir_ug.yaml
+        ("tunnel", "ulsg", "graph", None),
         ("indoor", "ir_ulsg", "graph", None),
     ],
 )
@@ -110,11 +112,19 @@ def test_experiment_model_defaults_reach_their_variant_alone(experiment, model, 
     assert cfg.model.get("rotation_correction") == rotation
     assert cfg.range_bias == bias
     validate_config(cfg)
-    if (experiment, model) == ("outdoor", "ir_ulsg"):
-        cfg = _compose(["experiment=outdoor", "model=ir_ulsg", "range_bias=null",
-                        "model.rotation_correction=graph"])
+    if model == "ir_ulsg" and experiment != "indoor":
+        cfg = _compose(
+            [
+                f"experiment={experiment}",
+                "model=ir_ulsg",
+                "range_bias=null",
+                "model.rotation_correction=graph",
+            ]
+        )
         assert cfg.range_bias is None and cfg.model.rotation_correction == "graph"
-        cfg = _compose(["experiment=outdoor", "model=ir_ulsg", "+ir_rotation_correction=none"])
+        cfg = _compose(
+            [f"experiment={experiment}", "model=ir_ulsg", "+ir_rotation_correction=none"]
+        )
         assert cfg.model.rotation_correction == "none"
 
 
