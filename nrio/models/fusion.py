@@ -12,10 +12,11 @@ the network predicts the pose in N_k, and the estimate is transformed back to W 
 next step's prior. Steps without any range return the prior unchanged.
 
 The recurrent state is a dict: ``p`` [B,3] and ``R`` [B,3,3] (the pose in W), plus for the IR
-variants ``v`` [B,3] (velocity in W) and ``h`` (the GRU state). The velocity is carried like an
-alpha-beta-gamma filter's: predicted with the IMU's acceleration minus an accelerometer-bias
-estimate ``b``, then both corrected by learned gains times the graph's correction of the prior
-(docs/architecture.md).
+variants ``v`` [B,3] (velocity in W) and ``h`` (the GRU state), and with
+``correction_gain="learned"`` ``P`` [B,3] (the prior position's variance per axis of N, m^2).
+The velocity is carried like an alpha-beta-gamma filter's: predicted with the IMU's
+acceleration minus an accelerometer-bias estimate ``b``, then both corrected by learned gains
+times the graph's correction of the prior (docs/architecture.md).
 """
 
 from __future__ import annotations
@@ -33,6 +34,7 @@ from nrio.graphs.builder import build_dense_graphs, build_graphs, build_graphs_a
 
 GRAPH_BUILDERS = {"auto": build_graphs_auto, "dense": build_dense_graphs, "sparse": build_graphs}
 ROTATION_CORRECTIONS = ("graph", "none", "ranging")
+CORRECTION_GAINS = ("full", "learned")
 
 STEP_INPUTS = ("n_center", "n_rot", "ranges", "mask", "uls_pos_w", "uls_valid", "uls_R_w")
 IMU_INPUTS = ("imu", "imu_dt", "imu_mask", "step_dt")
@@ -90,6 +92,18 @@ class RangingOdometry(nn.Module):
         one frame's lever arms of decimetres give a noisy heading, the gyro carries it
         between frames, and the small gain averages the frames the way a Kalman filter
         with a steady gain does. It needs no training and may be switched on a trained model.
+    correction_gain: ``full`` (the paper's): the estimate is the prior plus the graph's
+        translation. ``learned`` (IR variants): a Kalman-like gain per axis of N applies it,
+        K = P / (P + S), where P is the prior position's variance, carried in the state (grown
+        by a learned process noise per second, shrunk to (1 - K) P by each update, set at the
+        start from ``start_pos_sigma``) and S the graph's own variance of its correction (three
+        more outputs of its head, in ``residual_scale`` units, exp-parametrised); the body node
+        sees log P. Far outside the anchors' hull one frame's ranges see the height poorly:
+        with the gain the frames are averaged the way a filter averages them, over runs much
+        longer than the training windows (docs/architecture.md).
+    process_noise: initial process noise (m^2/s per axis; learned) of ``learned``.
+    start_pos_sigma: std (m per axis) of the start position of an online run (its ULS pose),
+        P's start value with ``learned``.
     heading_gain: fraction of the per-frame yaw step applied per step (``ranging``).
     heading_huber: metres; range residuals beyond it are down-weighted (NLOS, multipath).
     max_heading_step: bound (rad) on one step's ``ranging`` turn (and ``tilt_gain``'s).
@@ -127,6 +141,9 @@ class RangingOdometry(nn.Module):
         heading_huber: float = 0.3,
         max_heading_step: float = 0.02,
         tilt_gain: float = 0.0,
+        correction_gain: str = "full",
+        process_noise: float = 0.1,
+        start_pos_sigma: float = 1.0,
     ):
         super().__init__()
         self.name = name
@@ -140,12 +157,36 @@ class RangingOdometry(nn.Module):
             inertial = inertial()
         self.inertial = inertial
         feat_dim = inertial.feat_dim if inertial is not None else 0
+        if correction_gain not in CORRECTION_GAINS:
+            raise ValueError(
+                f"correction_gain must be one of {CORRECTION_GAINS}, not {correction_gain!r}"
+            )
+        self.learned_gain = correction_gain == "learned"
+        if self.learned_gain and inertial is None:
+            raise ValueError(
+                f"model {name}: correction_gain='learned' needs an IMU variant (ir_ug, ir_ulsg): "
+                "the prior's variance grows with the IMU steps' durations"
+            )
+        if not (process_noise > 0 and start_pos_sigma > 0):
+            raise ValueError(
+                "process_noise and start_pos_sigma must be > 0, not "
+                f"{process_noise!r}, {start_pos_sigma!r}"
+            )
+        self.correction_gain = correction_gain
+        self.start_pos_sigma = float(start_pos_sigma)
         body_dim = POSE_DIM + (5 if use_ls else 0) + (6 if self.ls_rotation else 0) + feat_dim
+        body_dim += 3 * int(self.learned_gain)
+        graph_kw = {"out_dim": 9} if self.learned_gain else {}
         self.graph_net = graph_net(
             anchor_dim=ANCHOR_DIM + 4 * int(prior_residual) + 6 * int(prior_gradient),
             tag_dim=TAG_DIM,
             body_dim=body_dim,
+            **graph_kw,
         )
+        if self.learned_gain:  # softplus^-1 of the initial process noise, per axis
+            q = torch.tensor(float(process_noise))
+            raw = q + torch.log(-torch.expm1(-q))
+            self.process_noise_raw = nn.Parameter(raw.expand(3).clone())
         self.max_speed, self.max_accel_bias = float(max_speed), float(max_accel_bias)
         if graph_layout not in GRAPH_BUILDERS:
             choices = sorted(GRAPH_BUILDERS)
@@ -197,13 +238,20 @@ class RangingOdometry(nn.Module):
         return STEP_INPUTS + (IMU_INPUTS if self.uses_imu else ())
 
     def initial_state(
-        self, p_w: Tensor, R_w: Tensor, v_w: Tensor | None = None, f_b: Tensor | None = None
+        self,
+        p_w: Tensor,
+        R_w: Tensor,
+        v_w: Tensor | None = None,
+        f_b: Tensor | None = None,
+        pos_sigma: Tensor | None = None,
     ) -> State:
         """The recurrent state before the first step: a pose (and a velocity, default 0).
 
         With ``f_b`` [B,3] (the mean specific force of the first step, IR variants) roll and
         pitch are levelled with gravity and only the yaw of ``R_w`` is kept: a ULS orientation
-        from lever arms of decimetres is too tilted to remove gravity with.
+        from lever arms of decimetres is too tilted to remove gravity with. ``pos_sigma`` [B]
+        (m; default ``start_pos_sigma``): the start position's std, with ``correction_gain=
+        "learned"``.
         """
         if self.uses_imu and f_b is not None:
             R_w = level_with_gravity(R_w, f_b)
@@ -212,6 +260,10 @@ class RangingOdometry(nn.Module):
             state["v"] = torch.zeros_like(p_w) if v_w is None else v_w
             state["b"] = torch.zeros_like(p_w)  # accelerometer bias estimate, in W
             state["h"] = self.inertial.initial_state(p_w.shape[0], p_w)
+        if self.learned_gain:
+            if pos_sigma is None:
+                pos_sigma = torch.full_like(p_w[:, 0], self.start_pos_sigma)
+            state["P"] = (pos_sigma.to(p_w.dtype) ** 2)[:, None].expand_as(p_w).clone()
         return state
 
     # ------------------------------------------------------------------------------ step
@@ -253,6 +305,10 @@ class RangingOdometry(nn.Module):
             R_w = ir["delta_R"] @ R_w
             outputs["delta_w"] = ir["delta_p"]
             feats.append(ir["feat"])
+        if self.learned_gain:  # the prior's variance, grown over the step
+            q = nn.functional.softplus(self.process_noise_raw)
+            P = state["P"] + q * x["step_dt"].clamp_min(0)[:, None]
+            feats.append(torch.log(P / self.residual_scale**2).clamp(-10.0, 10.0) / 5.0)
         p_n = points_w_to_n(p_w, c, Rn)  # [B,3] the prior in N
         R_n = rotations_w_to_n(R_w, Rn)  # [B,3,3]
         anchors_n = points_w_to_n(x["anchors_w"], c[:, None], Rn[:, None])  # [B,A,3]
@@ -281,11 +337,17 @@ class RangingOdometry(nn.Module):
             torch.cat(body, dim=-1),
             anchor_extra=extra,
         )
-        out = self.graph_net(graph)  # [B,6]
+        out = self.graph_net(graph)  # [B,6] (learned gain: [B,9])
         has = x["mask"].flatten(1).any(-1)[:, None]  # steps without ranges keep their prior
-        p_new_n = p_n + torch.where(has, out[:, :3] * s, torch.zeros_like(p_n))
+        correction = out[:, :3] * s
+        if self.learned_gain:
+            S = self.residual_scale**2 * torch.exp(out[:, 6:9].clamp(-10.0, 10.0))
+            K = torch.where(has, P / (P + S), torch.zeros_like(P))
+            correction, P = K * correction, (1 - K) * P
+            outputs["gain"] = K
+        p_new_n = p_n + torch.where(has, correction, torch.zeros_like(p_n))
         turn = has if self._rotation_correction == "graph" else torch.zeros_like(has)
-        dR = roma.rotvec_to_rotmat(torch.where(turn, out[:, 3:], torch.zeros_like(p_n)))
+        dR = roma.rotvec_to_rotmat(torch.where(turn, out[:, 3:6], torch.zeros_like(p_n)))
         R_new_n = R_n @ dR
         p_new_w = points_n_to_w(p_new_n, c, Rn)
         R_new_w = Rn @ R_new_n
@@ -309,6 +371,8 @@ class RangingOdometry(nn.Module):
             b = state["b"] - torch.sigmoid(self.bias_gain_logit) * innovation / dt
             new_state["b"] = b.clamp(-self.max_accel_bias, self.max_accel_bias)
             new_state["h"] = ir["h"]
+            if self.learned_gain:
+                new_state["P"] = P
             if self.tilt_gain > 0:
                 R_new_w = self._level(x, R_new_w, (new_state["v"] - state["v"]) / dt) @ R_new_w
                 new_state["R"] = R_new_w

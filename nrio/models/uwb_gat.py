@@ -40,6 +40,8 @@ class UWBGraphNet(nn.Module):
         fast: compute the layers with the fused path (`_forward_fast`) on graphs of
             `nrio.graphs.builder.build_graphs`; False always runs the PyG modules. Both use the
             same parameters and agree to float rounding (tests/models/test_fast_paths.py).
+        out_dim: the head's outputs: 6 (the correction), or more for a variant that reads extra
+            ones after them (`RangingOdometry`'s learned gain: 3 log-variances).
 
     The fused path: in a graph of `build_graphs` every anchor node has one tag and every tag one
     body, so the tag -> anchor and body -> tag attentions are softmaxes over a single edge
@@ -60,6 +62,7 @@ class UWBGraphNet(nn.Module):
         dropout: float = 0.0,
         aggr: str = "sum",
         fast: bool = True,
+        out_dim: int = 6,
     ):
         super().__init__()
         self.hidden, self.heads, self.dropout, self.aggr = hidden, heads, dropout, aggr
@@ -92,12 +95,15 @@ class UWBGraphNet(nn.Module):
             nn.ModuleDict({t: nn.LayerNorm(hidden) for t in NODE_TYPES}) for _ in range(layers)
         )
         self.act = nn.ELU()
-        self.head = mlp([hidden + body_dim, hidden, hidden, 6])
+        if out_dim < 6:
+            raise ValueError(f"out_dim must be >= 6 (a translation and a rotation), not {out_dim}")
+        self.head = mlp([hidden + body_dim, hidden, hidden, out_dim])
         nn.init.zeros_(self.head[-1].weight)
         nn.init.zeros_(self.head[-1].bias)
 
     def forward(self, graph: HeteroData | DenseGraphs) -> Tensor:
-        """Returns [B, 6]: translation correction (3) and rotation-vector correction (3) in N."""
+        """Returns [B, out_dim]: translation (3) and rotation-vector (3) corrections in N,
+        then any extra outputs."""
         if isinstance(graph, DenseGraphs):
             if self._fast_ok(graph):
                 return self._forward_dense(graph)

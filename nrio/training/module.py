@@ -100,7 +100,11 @@ class NRIOModule(L.LightningModule):
         v0 = batch["gt_v_w"][:, 0]
         if train:
             v0 = v0 + torch.randn_like(v0) * self.init_vel_sigma
-        return self.model.initial_state(p0, R0, v0)
+        pos_sigma = None
+        if self.model.learned_gain:  # the start's std: ULS (as online) or the noise drawn here
+            noisy = torch.full_like(p0[:, 0], max(self.init_pos_sigma, 1e-3))
+            pos_sigma = torch.where(from_uls, self.model.start_pos_sigma, noisy)
+        return self.model.initial_state(p0, R0, v0, pos_sigma=pos_sigma)
 
     def initial_pose(self, batch: dict[str, Tensor], train: bool) -> tuple[Tensor, Tensor, Tensor]:
         """Start pose (p [B,3], R [B,3,3]) of each window and whether it is the ULS one [B]."""

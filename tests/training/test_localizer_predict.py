@@ -222,3 +222,24 @@ def test_compare_groups_predict_runs_as_the_training_runs_they_passed(trained, t
         "seed": None,
         "overrides": [],
     }
+
+
+def test_a_learned_gain_run_trains_loads_and_streams_like_its_offline_pass(trained, tmp_path):
+    """``model.correction_gain=learned``: the checkpoint rebuilds the gain's model (its process
+    noise included), and the streaming Localizer carries its variance as the offline pass does."""
+    root, _ = trained
+    with initialize_config_dir(config_dir=config_dir(), version_base="1.3"):
+        cfg = compose("train", overrides=[*_train_overrides(root), "model.correction_gain=learned"])
+    metrics = train.run(cfg, tmp_path)
+    assert np.isfinite(metrics["ir_ulsg/test/ape_xyz_rmse"])
+    ckpt = tmp_path / "checkpoints" / "last.ckpt"
+    model, info = load_model(ckpt)
+    assert model.learned_gain
+    saved = torch.load(ckpt, map_location="cpu", weights_only=False)["state_dict"]
+    torch.testing.assert_close(model.process_noise_raw, saved["model.process_noise_raw"])
+    seq = read_sequence(root / "c")
+    offline, _ = run_online(model, prepare_sequence(seq, info["prior_uls"]))
+    loc = Localizer.from_checkpoint(
+        ckpt, seq.anchors_w, seq.tags_b, first_step_dt=step_durations(seq.t)[0]
+    )
+    np.testing.assert_allclose(stream(loc, seq), offline, atol=2e-4)
