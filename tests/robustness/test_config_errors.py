@@ -94,23 +94,27 @@ def test_one_key_sets_the_ir_variants_orientation(model, expected):
 
 
 @pytest.mark.parametrize(
-    "experiment, model, rotation, bias",
+    "experiment, model, rotation, bias, gain",
     [
-        ("outdoor", "ir_ulsg", "ranging", "mean"),  # conf/experiment_model/outdoor_ir_ulsg.yaml
-        ("outdoor", "ir_ug", "graph", None),
-        ("outdoor", "ulsg", "graph", None),
-        ("tunnel", "ir_ulsg", "ranging", None),  # conf/experiment_model/tunnel_ir_ulsg.yaml
-        ("tunnel", "ir_ug", "ranging", None),  # conf/experiment_model/tunnel_ir_ug.yaml
-        ("tunnel", "ulsg", "graph", None),
-        ("indoor", "ir_ulsg", "graph", None),
+        # conf/experiment_model/outdoor_ir_ulsg.yaml
+        ("outdoor", "ir_ulsg", "ranging", "mean", "learned"),
+        ("outdoor", "ir_ug", "graph", None, "full"),
+        ("outdoor", "ulsg", "graph", None, None),
+        ("tunnel", "ir_ulsg", "ranging", None, "full"),  # conf/experiment_model/tunnel_ir_ulsg.yaml
+        ("tunnel", "ir_ug", "ranging", None, "full"),  # conf/experiment_model/tunnel_ir_ug.yaml
+        ("tunnel", "ulsg", "graph", None, None),
+        ("indoor", "ir_ulsg", "graph", None, "full"),
     ],
 )
-def test_experiment_model_defaults_reach_their_variant_alone(experiment, model, rotation, bias):
+def test_experiment_model_defaults_reach_their_variant_alone(
+    experiment, model, rotation, bias, gain
+):
     """conf/experiment_model/<experiment>_<model>.yaml sets what one experiment decided for one
     variant; the other variants and experiments keep theirs, and the command line wins."""
     cfg = _compose([f"experiment={experiment}", f"model={model}"])
     assert cfg.model.get("rotation_correction") == rotation
     assert cfg.range_bias == bias
+    assert cfg.model.get("correction_gain") == gain
     validate_config(cfg)
     if model == "ir_ulsg" and experiment != "indoor":
         cfg = _compose(
@@ -119,9 +123,11 @@ def test_experiment_model_defaults_reach_their_variant_alone(experiment, model, 
                 "model=ir_ulsg",
                 "range_bias=null",
                 "model.rotation_correction=graph",
+                "model.correction_gain=full",
             ]
         )
         assert cfg.range_bias is None and cfg.model.rotation_correction == "graph"
+        assert cfg.model.correction_gain == "full"
         cfg = _compose(
             [f"experiment={experiment}", "model=ir_ulsg", "+ir_rotation_correction=none"]
         )
