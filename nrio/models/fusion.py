@@ -161,7 +161,7 @@ class RangingOdometry(nn.Module):
             raise ValueError(
                 f"correction_gain must be one of {CORRECTION_GAINS}, not {correction_gain!r}"
             )
-        self.learned_gain = correction_gain == "learned"
+        self.correction_gain = correction_gain
         if self.learned_gain and inertial is None:
             raise ValueError(
                 f"model {name}: correction_gain='learned' needs an IMU variant (ir_ug, ir_ulsg): "
@@ -172,7 +172,6 @@ class RangingOdometry(nn.Module):
                 "process_noise and start_pos_sigma must be > 0, not "
                 f"{process_noise!r}, {start_pos_sigma!r}"
             )
-        self.correction_gain = correction_gain
         self.start_pos_sigma = float(start_pos_sigma)
         body_dim = POSE_DIM + (5 if use_ls else 0) + (6 if self.ls_rotation else 0) + feat_dim
         body_dim += 3 * int(self.learned_gain)
@@ -209,6 +208,11 @@ class RangingOdometry(nn.Module):
     @property
     def uses_imu(self) -> bool:
         return self.inertial is not None
+
+    @property
+    def learned_gain(self) -> bool:
+        """Whether the graph's translation goes through the learned gain (``correction_gain``)."""
+        return self.correction_gain == "learned"
 
     @property
     def rotation_correction(self) -> str:

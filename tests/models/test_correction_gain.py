@@ -13,13 +13,11 @@ import functools
 import pytest
 import torch
 
-from nrio.models.fusion import RangingOdometry
+from nrio.models.fusion import IMU_INPUTS, STATIC_INPUTS, STEP_INPUTS, RangingOdometry
 from nrio.models.inertial import InertialNet
 from nrio.models.uwb_gat import UWBGraphNet
 from nrio.sim.generate import Simulator, load_scene_config
 from nrio.training.prepare import prepare_sequence
-
-STATIC = ("anchors_w", "tags_b", "tag_valid", "planar", "height")
 
 
 @pytest.fixture(scope="module")
@@ -38,12 +36,9 @@ def _model(**kw):
 
 
 def _step_input(prep, k):
-    x = {key: prep[key][k : k + 1] for key in STEP_KEYS}
-    x.update({key: prep[key][None] for key in STATIC})
+    x = {key: prep[key][k : k + 1] for key in STEP_INPUTS + IMU_INPUTS}
+    x.update({key: prep[key][None] for key in STATIC_INPUTS})
     return x
-
-
-STEP_KEYS = _model().step_inputs
 
 
 def _set_head(model, translation, log_var):
