@@ -45,6 +45,7 @@ module:                  # nrio.training.module.NRIOModule
   init_uls_prob: 0.3     # probability of starting a window from its ULS pose instead
   init_yaw_lost_prob: 0.0  # probability of starting a window with a random heading instead
   tbptt: null            # truncated BPTT length in steps (null: whole window)
+  process_noise_lr_scale: 1.0  # learning-rate factor of the learned gain's process noise (module.py)
   resolve_augmented_uls: false  # ULS solved again where an augmentation dropped ranges
 augment:
   anchor_dropout: {p: 0.1, p_measurement: 0.02}

@@ -66,6 +66,7 @@ CHECKS: dict[str, dict[str, tuple]] = {
         "init_yaw_lost_prob": _PROB,
         "init_vel_sigma": _NONNEG,
         "tbptt": _POSITIVE,
+        "process_noise_lr_scale": _POSITIVE,
     },
     "augment.anchor_dropout": {"p": _PROB, "p_measurement": _PROB},
     "augment.anchor_outage": {

@@ -240,7 +240,9 @@ class Localizer:
             f_b = None
             if self.model.uses_imu:
                 f_b = self.model.mean_specific_force(x["imu"], x["imu_mask"])
-            self.state = self.model.initial_state(x["uls_pos_w"], x["uls_R_w"], f_b=f_b)
+            self.state = self.model.initial_state(
+                x["uls_pos_w"], x["uls_R_w"], f_b=f_b, n_rot=x["n_rot"]
+            )
             self.valid = True
         self.state, _ = self.model.step(self.state, x)
         R = self.state["R"][0].double().numpy()

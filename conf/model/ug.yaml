@@ -11,5 +11,8 @@ prior_gradient: false  # add the Gauss-Newton gradient rows at the prior (residu
 length_scale: 1.0      # metres per network length unit (set per scene by the experiment)
 residual_scale: 0.1    # metres per unit of the residual-like inputs
 graph_layout: auto     # dense | sparse | auto: how step graphs reach the GAT (speed only; fusion.py)
+# true: the start's height is fused with the train flights' heights (mean, std; fitted by
+# nrio-train, carried in the checkpoint; fusion.py); a ULS height far out is metres off
+start_height_prior: false
 rotation_correction: graph  # graph | none | ranging (IR variants: the IR's gyro alone, or with a yaw
                             # step from the tags' lever arms; fusion.py)

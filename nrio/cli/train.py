@@ -33,6 +33,7 @@ from nrio.training.checkpoint_io import (
 )
 from nrio.training.module import NRIOModule
 from nrio.training.online import ModelMethod, checked_rotation_correction
+from nrio.training.prepare import height_prior
 
 log = logging.getLogger("nrio.train")
 
@@ -131,6 +132,13 @@ def run(cfg: DictConfig, run_dir: Path) -> dict[str, float]:
     dm.setup()
     # the fitted pair biases travel with the checkpoints (nrio-predict, Localizer)
     module.config["range_bias"] = dm.range_bias.to_records() if dm.range_bias else None
+    if module.model.start_height_prior:  # the train flights' heights, carried in the state dict
+        try:
+            mean, std = height_prior(dm.sequences["train"])
+        except ValueError as e:
+            raise ConfigError("model.start_height_prior", str(e)) from None
+        module.model.set_start_height(mean, std)
+        log.info("start height prior from the train flights: %.3f +- %.3f m", mean, std)
     ckpt_path = cfg.ckpt_path
     if ckpt_path == "last":  # the newest checkpoint that loads (a corrupt one is skipped)
         found = newest_valid_checkpoint(run_dir / "checkpoints")

@@ -104,6 +104,12 @@ class RangingOdometry(nn.Module):
     process_noise: initial process noise (m^2/s per axis; learned) of ``learned``.
     start_pos_sigma: std (m per axis) of the start position of an online run (its ULS pose),
         P's start value with ``learned``.
+    start_height_prior: fuse the start position's height with the heights of the train flights
+        (their mean and std, `set_start_height`, carried in the checkpoint): the start z is
+        the inverse-variance mean of the start's own z (std ``pos_sigma``, `initial_state`)
+        and the prior's, and with ``learned`` P's z starts at the fused variance. Far outside
+        the anchors' hull a ULS height is metres off, further than the flights' heights
+        spread; the bound of `nrio.sim.report` starts from the same prior.
     heading_gain: fraction of the per-frame yaw step applied per step (``ranging``).
     heading_huber: metres; range residuals beyond it are down-weighted (NLOS, multipath).
     max_heading_step: bound (rad) on one step's ``ranging`` turn (and ``tilt_gain``'s).
@@ -144,6 +150,7 @@ class RangingOdometry(nn.Module):
         correction_gain: str = "full",
         process_noise: float = 0.1,
         start_pos_sigma: float = 1.0,
+        start_height_prior: bool = False,
     ):
         super().__init__()
         self.name = name
@@ -173,6 +180,9 @@ class RangingOdometry(nn.Module):
                 f"{process_noise!r}, {start_pos_sigma!r}"
             )
         self.start_pos_sigma = float(start_pos_sigma)
+        self.start_height_prior = bool(start_height_prior)
+        if self.start_height_prior:  # (mean, std) of the train flights' heights, in W (m)
+            self.register_buffer("start_height", torch.full((2,), float("nan")))
         body_dim = POSE_DIM + (5 if use_ls else 0) + (6 if self.ls_rotation else 0) + feat_dim
         body_dim += 3 * int(self.learned_gain)
         graph_kw = {"out_dim": 9} if self.learned_gain else {}
@@ -208,6 +218,15 @@ class RangingOdometry(nn.Module):
     @property
     def uses_imu(self) -> bool:
         return self.inertial is not None
+
+    def set_start_height(self, mean: float, std: float) -> None:
+        """The height prior of ``start_height_prior`` (m, in W): the train flights' heights."""
+        if not self.start_height_prior:
+            raise ValueError(f"model {self.name}: set_start_height needs start_height_prior=true")
+        if not (math.isfinite(mean) and math.isfinite(std) and std > 0):
+            raise ValueError(f"start height prior: mean {mean!r} and std {std!r} must be "
+                             "finite, the std > 0")
+        self.start_height.copy_(torch.tensor([float(mean), float(std)]))
 
     @property
     def learned_gain(self) -> bool:
@@ -248,27 +267,50 @@ class RangingOdometry(nn.Module):
         v_w: Tensor | None = None,
         f_b: Tensor | None = None,
         pos_sigma: Tensor | None = None,
+        n_rot: Tensor | None = None,
     ) -> State:
         """The recurrent state before the first step: a pose (and a velocity, default 0).
 
         With ``f_b`` [B,3] (the mean specific force of the first step, IR variants) roll and
         pitch are levelled with gravity and only the yaw of ``R_w`` is kept: a ULS orientation
         from lever arms of decimetres is too tilted to remove gravity with. ``pos_sigma`` [B]
-        (m; default ``start_pos_sigma``): the start position's std, with ``correction_gain=
-        "learned"``.
+        (m; default ``start_pos_sigma``): the start position's std, P's start with
+        ``correction_gain="learned"`` and the weight of its height against the prior of
+        ``start_height_prior``. ``n_rot`` [B,3,3]: the first step's nominal frame, in which P
+        is carried per axis (default: N's axes are W's; it matters only when the height
+        prior makes the start's variance differ between axes).
         """
         if self.uses_imu and f_b is not None:
             R_w = level_with_gravity(R_w, f_b)
+        if pos_sigma is None:
+            pos_sigma = torch.full_like(p_w[:, 0], self.start_pos_sigma)
+        pos_var = (pos_sigma.to(p_w.dtype) ** 2)[:, None].expand_as(p_w).clone()
+        if self.start_height_prior:
+            p_w, pos_var = self._with_height_prior(p_w, pos_var)
         state = {"p": p_w, "R": R_w}
         if self.uses_imu:
             state["v"] = torch.zeros_like(p_w) if v_w is None else v_w
             state["b"] = torch.zeros_like(p_w)  # accelerometer bias estimate, in W
             state["h"] = self.inertial.initial_state(p_w.shape[0], p_w)
-        if self.learned_gain:
-            if pos_sigma is None:
-                pos_sigma = torch.full_like(p_w[:, 0], self.start_pos_sigma)
-            state["P"] = (pos_sigma.to(p_w.dtype) ** 2)[:, None].expand_as(p_w).clone()
+        if self.learned_gain:  # the diagonal of R^T diag(var_W) R: the variance per axis of N
+            if self.start_height_prior and n_rot is not None:
+                pos_var = (n_rot.to(p_w.dtype) ** 2 * pos_var[..., None]).sum(-2)
+            state["P"] = pos_var
         return state
+
+    def _with_height_prior(self, p_w: Tensor, pos_var: Tensor) -> tuple[Tensor, Tensor]:
+        """The start position and its variance [B,3], z fused with the height prior."""
+        mean, std = (float(v) for v in self.start_height)
+        if not (math.isfinite(mean) and math.isfinite(std)):
+            raise ValueError(
+                f"model {self.name}: start_height_prior is on but no height prior was set "
+                "(set_start_height: nrio-train fits it on the train flights)"
+            )
+        w_start, w_prior = 1.0 / pos_var[:, 2], 1.0 / std**2
+        z = (p_w[:, 2] * w_start + mean * w_prior) / (w_start + w_prior)
+        p_w = torch.cat([p_w[:, :2], z[:, None]], -1)
+        pos_var = torch.cat([pos_var[:, :2], (1.0 / (w_start + w_prior))[:, None]], -1)
+        return p_w, pos_var
 
     # ------------------------------------------------------------------------------ step
     def step(self, state: State, x: dict[str, Tensor]) -> tuple[State, dict[str, Tensor]]:

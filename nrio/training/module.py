@@ -39,6 +39,11 @@ class NRIOModule(L.LightningModule):
         init_vel_sigma: std (m/s) of the noise on the ground-truth start velocity of a training
             window (IR variants; validation windows start at rest, like an online run).
         tbptt: truncated back-propagation length (steps; None = the whole window).
+        process_noise_lr_scale: learning-rate factor of the learned gain's process noise
+            (``model.correction_gain=learned``), which is also kept out of weight decay: three
+            scalars that set the filter's time constant, which the networks' rate moves too
+            slowly (30 outdoor epochs at 1e-3 moved them from 0.1 to 0.083-0.097 m^2/s, every
+            seed the same way). 1: the networks' rate.
         resolve_augmented_uls: solve the ULS prior again on the steps whose anchors or
             measurements an augmentation dropped (`nrio.training.prepare.resolve_uls`, with the
             options ``config["prior_uls"]``): every step for the variants that read ULS, the
@@ -63,6 +68,7 @@ class NRIOModule(L.LightningModule):
         init_yaw_lost_prob: float = 0.0,
         init_vel_sigma: float = 0.1,
         tbptt: int | None = None,
+        process_noise_lr_scale: float = 1.0,
         resolve_augmented_uls: bool = False,
         config: dict | None = None,
     ):
@@ -79,6 +85,7 @@ class NRIOModule(L.LightningModule):
         self.init_yaw_lost_prob = init_yaw_lost_prob
         self.init_vel_sigma = init_vel_sigma
         self.tbptt = tbptt
+        self.process_noise_lr_scale = float(process_noise_lr_scale)
         self.resolve_augmented_uls = resolve_augmented_uls
         self.config = dict(config or {})
         self.nonfinite_guard = NonFiniteGuard(max_consecutive=3)
@@ -93,18 +100,18 @@ class NRIOModule(L.LightningModule):
         start with a noisy ground-truth velocity, validation windows with the true one (a
         validation window is a piece of an online run, whose velocity the run would know)."""
         p0, R0, from_uls = self.initial_pose(batch, train)
+        # the start's std: ULS's (as online) or the noise drawn here (learned gain, height prior)
+        noisy = torch.full_like(p0[:, 0], max(self.init_pos_sigma, 1e-3))
+        pos_sigma = torch.where(from_uls, self.model.start_pos_sigma, noisy)
+        n_rot = batch["n_rot"][:, 0]
         if not self.model.uses_imu:
-            return self.model.initial_state(p0, R0)
+            return self.model.initial_state(p0, R0, pos_sigma=pos_sigma, n_rot=n_rot)
         f_b = self.model.mean_specific_force(batch["imu"][:, 0], batch["imu_mask"][:, 0])
         R0 = torch.where(from_uls[:, None, None], level_with_gravity(R0, f_b), R0)
         v0 = batch["gt_v_w"][:, 0]
         if train:
             v0 = v0 + torch.randn_like(v0) * self.init_vel_sigma
-        pos_sigma = None
-        if self.model.learned_gain:  # the start's std: ULS (as online) or the noise drawn here
-            noisy = torch.full_like(p0[:, 0], max(self.init_pos_sigma, 1e-3))
-            pos_sigma = torch.where(from_uls, self.model.start_pos_sigma, noisy)
-        return self.model.initial_state(p0, R0, v0, pos_sigma=pos_sigma)
+        return self.model.initial_state(p0, R0, v0, pos_sigma=pos_sigma, n_rot=n_rot)
 
     def initial_pose(self, batch: dict[str, Tensor], train: bool) -> tuple[Tensor, Tensor, Tensor]:
         """Start pose (p [B,3], R [B,3,3]) of each window and whether it is the ULS one [B]."""
@@ -220,8 +227,24 @@ class NRIOModule(L.LightningModule):
 
         checkpoint[CHECKPOINT_KEY] = {"version": 1, **self.config}
 
+    def parameter_groups(self) -> list[dict]:
+        """The optimizer's parameter groups: every parameter, and with the learned gain its
+        process noise apart (``lr_scale``: its factor on the optimizer's rate; no decay)."""
+        if not self.model.learned_gain:
+            return [{"params": list(self.parameters())}]
+        noise = self.model.process_noise_raw
+        rest = [p for p in self.parameters() if p is not noise]
+        return [
+            {"params": rest},
+            {"params": [noise], "weight_decay": 0.0, "lr_scale": self.process_noise_lr_scale},
+        ]
+
     def configure_optimizers(self):
-        opt = self.optimizer_factory(params=self.parameters())
+        groups = self.parameter_groups()
+        scales = [g.pop("lr_scale", 1.0) for g in groups]
+        opt = self.optimizer_factory(params=groups)
+        for group, scale in zip(opt.param_groups, scales, strict=True):
+            group["lr"] = group["lr"] * scale
         if self.scheduler_factory is None:
             return opt
         return {

@@ -76,7 +76,8 @@ def run_online_many(
     if start_yaw_deg:  # a wrong start heading (robustness studies: bench/recovery.py)
         yaw = torch.full((len(preps),), math.radians(start_yaw_deg), dtype=R0.dtype)
         R0 = yaw_rotmat(yaw) @ R0
-    state = model.initial_state(p0, R0, f_b=f_b)
+    n_rot = torch.stack([p["n_rot"][k] for p, k in zip(preps, k0, strict=True)])
+    state = model.initial_state(p0, R0, f_b=f_b, n_rot=n_rot)
     static = {k: batch[k] for k in STATIC_INPUTS}
     B = len(preps)
     ps, Rs = torch.empty(B, T, 3), torch.empty(B, T, 3, 3)

@@ -198,3 +198,26 @@ def first_valid_uls(prep: dict[str, Tensor]) -> int:
     """Index of the first step whose ULS solution is valid (0 if none is)."""
     valid = prep["uls_valid"].numpy()
     return int(np.argmax(valid)) if valid.any() else 0
+
+
+def height_prior(seqs: list[Sequence]) -> tuple[float, float]:
+    """Mean and std (m) of the ground-truth heights of ``seqs`` at their steps: what a model
+    trained on these flights knows of a flight's height before its first range
+    (``model.start_height_prior``; the start prior of `nrio.sim.report`'s bound).
+
+    Raises:
+        ValueError: naming the sequence, if there are none, one is planar (its height is known,
+            there is nothing to fuse) or has no ground truth.
+    """
+    if not seqs:
+        raise ValueError("a height prior needs train sequences, and there are none")
+    z = []
+    for seq in seqs:
+        if seq.meta.planar:
+            raise ValueError(
+                f"sequence {seq.name!r} is planar (its height is known): a start height prior "
+                "is for 3-D flights"
+            )
+        z.append(seq.gt_at_steps()[:, 2])
+    heights = np.concatenate(z)
+    return float(heights.mean()), float(max(heights.std(), 1e-3))
