@@ -224,8 +224,9 @@ class RangingOdometry(nn.Module):
         if not self.start_height_prior:
             raise ValueError(f"model {self.name}: set_start_height needs start_height_prior=true")
         if not (math.isfinite(mean) and math.isfinite(std) and std > 0):
-            raise ValueError(f"start height prior: mean {mean!r} and std {std!r} must be "
-                             "finite, the std > 0")
+            raise ValueError(
+                f"start height prior: mean {mean!r} and std {std!r} must be finite, the std > 0"
+            )
         self.start_height.copy_(torch.tensor([float(mean), float(std)]))
 
     @property

@@ -224,19 +224,39 @@ def test_compare_groups_predict_runs_as_the_training_runs_they_passed(trained, t
     }
 
 
-def test_a_learned_gain_run_trains_loads_and_streams_like_its_offline_pass(trained, tmp_path):
+@pytest.mark.parametrize(
+    "extra", [[], ["model.start_height_prior=true", "module.process_noise_lr_scale=30"]]
+)
+def test_a_learned_gain_run_trains_loads_and_streams_like_its_offline_pass(
+    trained, tmp_path, extra
+):
     """``model.correction_gain=learned``: the checkpoint rebuilds the gain's model (its process
-    noise included), and the streaming Localizer carries its variance as the offline pass does."""
+    noise included), and the streaming Localizer carries its variance as the offline pass does;
+    with the start height prior too, fitted on the train flight and carried by the checkpoint,
+    and the process noise at its own rate."""
     root, _ = trained
+    overrides = [*_train_overrides(root), "model.correction_gain=learned", *extra]
     with initialize_config_dir(config_dir=config_dir(), version_base="1.3"):
-        cfg = compose("train", overrides=[*_train_overrides(root), "model.correction_gain=learned"])
+        cfg = compose("train", overrides=overrides)
     metrics = train.run(cfg, tmp_path)
     assert np.isfinite(metrics["ir_ulsg/test/ape_xyz_rmse"])
     ckpt = tmp_path / "checkpoints" / "last.ckpt"
     model, info = load_model(ckpt)
     assert model.learned_gain
-    saved = torch.load(ckpt, map_location="cpu", weights_only=False)["state_dict"]
-    torch.testing.assert_close(model.process_noise_raw, saved["model.process_noise_raw"])
+    saved = torch.load(ckpt, map_location="cpu", weights_only=False)
+    torch.testing.assert_close(
+        model.process_noise_raw, saved["state_dict"]["model.process_noise_raw"]
+    )
+    groups = saved["optimizer_states"][0]["param_groups"]
+    scale = 30.0 if extra else 1.0
+    assert [g["initial_lr"] for g in groups] == pytest.approx([1e-3, 1e-3 * scale])
+    assert groups[1]["weight_decay"] == 0.0 and len(groups[1]["params"]) == 1
+    assert model.start_height_prior == bool(extra)
+    if extra:
+        z = read_sequence(root / "a").gt_at_steps()[:, 2]
+        torch.testing.assert_close(
+            model.start_height, torch.tensor([z.mean(), z.std()], dtype=torch.float32)
+        )
     seq = read_sequence(root / "c")
     offline, _ = run_online(model, prepare_sequence(seq, info["prior_uls"]))
     loc = Localizer.from_checkpoint(
