@@ -26,6 +26,7 @@ from nrio.evaluation.metrics import frame_errors
 from nrio.geometry.crlb import filter_position_bound, position_crlb
 from nrio.sim.generate import Simulator, ensure_dataset, load_scene_config
 from nrio.sim.labels import read_labels, read_range_labels, read_splits
+from nrio.training.prepare import height_prior
 
 
 def _subsets(labels) -> dict[str, np.ndarray]:
@@ -145,12 +146,15 @@ def causal_bounds(sim: Simulator, root: Path, seqs, sigmas) -> dict[str, np.ndar
     installation's ``pair_bias_std``) and ``filter_z`` (known), each [sum of T].
     """
     train = read_split(root, read_splits(root)["train"])
-    z_std = float(np.concatenate([s.gt_at_steps()[:, 2] for s in train]).std()) if train else 1.0
+    if any(s.meta.planar for s in train):  # the height is known
+        z_std = 1e-3
+    else:  # the train flights' heights: what model.start_height_prior fuses with
+        z_std = height_prior(train)[1] if train else 1.0
     kw = dict(
         accel_noise_density=sim.imu.accel_noise_density,
         accel_bias_random_walk=sim.imu.accel_bias_random_walk,
         accel_bias_init=sim.imu.accel_bias_init,
-        prior_pos_std=(1.0, 1.0, max(z_std, 1e-3)),
+        prior_pos_std=(1.0, 1.0, z_std),
     )
     out: dict[str, list] = {"filter": [], "filter_nocal": [], "filter_z": []}
     for seq, sigma in zip(seqs, sigmas, strict=True):
