@@ -94,20 +94,20 @@ def test_one_key_sets_the_ir_variants_orientation(model, expected):
 
 
 @pytest.mark.parametrize(
-    "experiment, model, rotation, bias, gain",
+    "experiment, model, rotation, bias, gain, height_prior",
     [
         # conf/experiment_model/outdoor_ir_ulsg.yaml
-        ("outdoor", "ir_ulsg", "ranging", "mean", "learned"),
-        ("outdoor", "ir_ug", "graph", None, "full"),
-        ("outdoor", "ulsg", "graph", None, None),
-        ("tunnel", "ir_ulsg", "ranging", None, "full"),  # conf/experiment_model/tunnel_ir_ulsg.yaml
-        ("tunnel", "ir_ug", "ranging", None, "full"),  # conf/experiment_model/tunnel_ir_ug.yaml
-        ("tunnel", "ulsg", "graph", None, None),
-        ("indoor", "ir_ulsg", "graph", None, "full"),
+        ("outdoor", "ir_ulsg", "ranging", "mean", "learned", True),
+        ("outdoor", "ir_ug", "graph", None, "full", False),
+        ("outdoor", "ulsg", "graph", None, None, False),
+        ("tunnel", "ir_ulsg", "ranging", None, "full", False),  # conf/experiment_model/tunnel_ir_ulsg.yaml
+        ("tunnel", "ir_ug", "ranging", None, "full", False),  # conf/experiment_model/tunnel_ir_ug.yaml
+        ("tunnel", "ulsg", "graph", None, None, False),
+        ("indoor", "ir_ulsg", "graph", None, "full", False),
     ],
 )
 def test_experiment_model_defaults_reach_their_variant_alone(
-    experiment, model, rotation, bias, gain
+    experiment, model, rotation, bias, gain, height_prior
 ):
     """conf/experiment_model/<experiment>_<model>.yaml sets what one experiment decided for one
     variant; the other variants and experiments keep theirs, and the command line wins."""
@@ -115,6 +115,7 @@ def test_experiment_model_defaults_reach_their_variant_alone(
     assert cfg.model.get("rotation_correction") == rotation
     assert cfg.range_bias == bias
     assert cfg.model.get("correction_gain") == gain
+    assert cfg.model.start_height_prior == height_prior
     validate_config(cfg)
     if model == "ir_ulsg" and experiment != "indoor":
         cfg = _compose(
@@ -124,10 +125,11 @@ def test_experiment_model_defaults_reach_their_variant_alone(
                 "range_bias=null",
                 "model.rotation_correction=graph",
                 "model.correction_gain=full",
+                "model.start_height_prior=false",
             ]
         )
         assert cfg.range_bias is None and cfg.model.rotation_correction == "graph"
-        assert cfg.model.correction_gain == "full"
+        assert cfg.model.correction_gain == "full" and not cfg.model.start_height_prior
         cfg = _compose(
             [f"experiment={experiment}", "model=ir_ulsg", "+ir_rotation_correction=none"]
         )
