@@ -4,13 +4,15 @@
 # per tag-anchor pair (fitted on train), the graph's translation applied through a learned
 # Kalman-like gain (fusion.py, correction_gain), and the start's height fused with the train
 # flights' heights (fusion.py, start_height_prior). Decided on the 8 outdoor decision flights,
-# rules 15, 17, 21 and 23 of docs/results/decision_rules_session9.md / _session10.md /
+# rules 15, 17, 21, 23 and 25 of docs/results/decision_rules_session9.md / _session10.md /
 # _session11.md / _session12.md: IR-ULSG mean xyz 0.319 m (the paper's graph rotation, raw
 # ranges) -> 0.269 (yaw step) -> 0.267 m (both); then, re-trained on another machine, 0.318 ->
-# 0.293 m with the learned gain -> 0.216 m with the height prior. IR-UG lost with the yaw step
+# 0.293 m with the learned gain -> 0.216 m with the height prior -> 0.196 m with a ULS start
+# std of 2 m (30 m out a ULS height is off by more than 1 m). IR-UG lost with the yaw step
 # (0.380 -> 0.435 m), so it keeps the graph's rotation.
 range_bias: mean
 model:
   rotation_correction: ${oc.select:ir_rotation_correction,ranging}
   correction_gain: learned
   start_height_prior: true
+  start_pos_sigma: 2.0
