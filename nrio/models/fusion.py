@@ -294,7 +294,7 @@ class RangingOdometry(nn.Module):
             state["b"] = torch.zeros_like(p_w)  # accelerometer bias estimate, in W
             state["h"] = self.inertial.initial_state(p_w.shape[0], p_w)
         if self.learned_gain:  # the diagonal of R^T diag(var_W) R: the variance per axis of N
-            if self.start_height_prior and n_rot is not None:
+            if n_rot is not None:
                 pos_var = (n_rot.to(p_w.dtype) ** 2 * pos_var[..., None]).sum(-2)
             state["P"] = pos_var
         return state
