@@ -183,27 +183,28 @@ class UWBGraphNet(nn.Module):
         x = {t: _run_mlp(self.encoders[t], graph[t].x) for t in NODE_TYPES}
         tag_of_anchor = graph[ANCHOR_TO_TAG].edge_index[1]  # sources: the anchor nodes in order
         body_of_tag = graph[TAG_TO_BODY].edge_index[1]  # sources: the tag nodes in order
-        for norms, plan in zip(self.norms, self._plans(), strict=True):
+        plans = self._plans()
+        for i, (norms, plan) in enumerate(zip(self.norms, plans, strict=True)):
             a2t, t2a, t2b, b2t = plan["convs"]
-            pa = F.linear(x["anchor"], plan["anchor"])
             pt = F.linear(x["tag"], plan["tag"])
             pb = F.linear(x["body"], plan["body"])
             out = {
-                # one source per target: the softmax is 1, the message the source's projection
-                "anchor": pt[:, :hid][tag_of_anchor] + t2a.bias,
-                "tag": self._attend(
-                    a2t, pa[:, :hid], pa[:, hid:], pt[:, 2 * hid + H :], tag_of_anchor
-                )
-                + (pb[:, :hid][body_of_tag] + b2t.bias),
                 "body": self._attend(
                     t2b,
                     pt[:, hid : 2 * hid],
                     pt[:, 2 * hid : 2 * hid + H],
                     pb[:, hid:],
                     body_of_tag,
-                ),
+                )
             }
-            x = {t: _layer_norm(norms[t], x[t] + F.elu(out[t])) for t in NODE_TYPES}
+            if i < len(plans) - 1:  # the last layer's anchor and tag updates reach no output
+                pa = F.linear(x["anchor"], plan["anchor"])
+                # one source per target: the softmax is 1, the message the source's projection
+                out["anchor"] = pt[:, :hid][tag_of_anchor] + t2a.bias
+                out["tag"] = self._attend(
+                    a2t, pa[:, :hid], pa[:, hid:], pt[:, 2 * hid + H :], tag_of_anchor
+                ) + (pb[:, :hid][body_of_tag] + b2t.bias)
+            x = {t: _layer_norm(norms[t], x[t] + F.elu(out[t])) if t in out else x[t] for t in x}
         # Parameters without effect on the output (the single-edge attentions, the last layer's
         # projections that never reach the body) may get zero or no gradient where PyG's path
         # gives them ~1e-16 or none: their values never change an output.
@@ -223,26 +224,29 @@ class UWBGraphNet(nn.Module):
         keep_a = g.measured[..., None].to(x_a.dtype)  # [B,M,A,1]
         keep_t = g.tag_valid[..., None].to(x_a.dtype)  # [B,M,1]
         off_a, off_t = (keep_a - 1) * 1e30, (keep_t - 1) * 1e30
-        for norms, plan in zip(self.norms, self._dense_plans(), strict=True):
+        plans = self._dense_plans()
+        for i, (norms, plan) in enumerate(zip(self.norms, plans, strict=True)):
             a2t, _, t2b, _ = plan["convs"]
-            v_a, s_a = torch.mm(x_a, plan["anchor_t"]).view(B, M, A, hid + H).split([hid, H], -1)
             pt = torch.addmm(plan["tag_bias"], x_t, plan["tag_t"]).view(B, M, 2 * hid + 2 * H)
             msg_a, v_t, s_t, dst_a = pt.split([hid, hid, H, H], -1)
             msg_b, dst_t = torch.addmm(plan["body_bias"], x_b, plan["body_t"]).split([hid, H], -1)
-            # tag <- its anchors (attention over A) + its body (a single edge)
-            e = F.leaky_relu(s_a + dst_a[:, :, None], a2t.negative_slope) + off_a
-            alpha = torch.softmax(e, dim=2) * keep_a  # [B,M,A,H]
-            out_t = (alpha[..., None] * v_a.view(B, M, A, H, d)).sum(2).view(B, M, hid)
-            out_t = out_t + msg_b[:, None]
             # body <- its tags (attention over M)
             e = F.leaky_relu(s_t + dst_t[:, None], t2b.negative_slope) + off_t
             alpha = torch.softmax(e, dim=1) * keep_t  # [B,M,H]
             out_b = (alpha[..., None] * v_t.view(B, M, H, d)).sum(1).view(B, hid) + t2b.bias
+            x_b = _layer_norm(norms["body"], x_b + F.elu(out_b))  # (msg_b: its old value)
+            if i == len(plans) - 1:  # the last layer's anchor and tag updates reach no output
+                break
+            # tag <- its anchors (attention over A) + its body (a single edge)
+            v_a, s_a = torch.mm(x_a, plan["anchor_t"]).view(B, M, A, hid + H).split([hid, H], -1)
+            e = F.leaky_relu(s_a + dst_a[:, :, None], a2t.negative_slope) + off_a
+            alpha = torch.softmax(e, dim=2) * keep_a  # [B,M,A,H]
+            out_t = (alpha[..., None] * v_a.view(B, M, A, H, d)).sum(2).view(B, M, hid)
+            out_t = out_t + msg_b[:, None]
             # anchor <- its tag (a single edge: the softmax is 1)
             x_a = x_a.view(B, M, A, hid) + F.elu(msg_a)[:, :, None]
             x_a = _layer_norm(norms["anchor"], x_a).view(B * M * A, hid)
             x_t = _layer_norm(norms["tag"], x_t + F.elu(out_t).view(B * M, hid))
-            x_b = _layer_norm(norms["body"], x_b + F.elu(out_b))
         return _run_mlp(self.head, torch.cat([x_b, g.body_x], dim=-1))
 
     def _dense_plans(self) -> list[dict]:
