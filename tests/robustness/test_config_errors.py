@@ -117,6 +117,7 @@ def test_experiment_model_defaults_reach_their_variant_alone(
     assert cfg.model.get("correction_gain") == gain
     assert cfg.model.start_height_prior == height_prior
     assert cfg.model.get("start_pos_sigma", 1.0) == (2.0 if height_prior else 1.0)
+    assert cfg.threads == (None if experiment == "indoor" else 1)  # small per-step ops
     validate_config(cfg)
     if model == "ir_ulsg" and experiment != "indoor":
         cfg = _compose(
