@@ -7,10 +7,7 @@ defaults:
   - /method@baselines.eskf_calib: eskf_calib   # ... on ranges corrected per pair
   - override /data: sim_outdoor
   - override /model: ir_ulsg
-# one torch thread: the IR variants step window by window through small ops (4 tags, 4 anchors),
-# so a second intra-op thread costs more than it gives (session 13, alone on 2 cores:
-# IR-ULSG 42 s an epoch against 48 s with torch's default of 2 threads,
-# ULSG 21 against 20 s).
+# one torch thread: the IR variants' per-step ops are small (timings: docs/training.md, Threads)
 threads: 1
 windows:
   window: 64         # 3.2 s of 20 Hz steps: long enough for IMU drift to show

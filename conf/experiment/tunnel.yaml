@@ -8,9 +8,7 @@ defaults:
   - /method@baselines.eskf_calib: eskf_calib   # ... on ranges corrected per pair
   - override /data: sim_tunnel
   - override /model: ir_ulsg
-# one torch thread: the IR variants step window by window through small per-step ops,
-# so a second intra-op thread costs more than it gives (session 13, alone on 2 cores:
-# IR-ULSG 62 s an epoch against 65 s with torch's default of 2 threads).
+# one torch thread: the IR variants' per-step ops are small (timings: docs/training.md, Threads)
 threads: 1
 windows:
   window: 64         # 6.4 s of 10 Hz steps: long enough for IMU drift to show

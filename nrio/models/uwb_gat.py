@@ -234,7 +234,8 @@ class UWBGraphNet(nn.Module):
             e = F.leaky_relu(s_t + dst_t[:, None], t2b.negative_slope) + off_t
             alpha = torch.softmax(e, dim=1) * keep_t  # [B,M,H]
             out_b = (alpha[..., None] * v_t.view(B, M, H, d)).sum(1).view(B, hid) + t2b.bias
-            x_b = _layer_norm(norms["body"], x_b + F.elu(out_b))  # (msg_b: its old value)
+            # (the tag update below reads msg_b, projected from x_b before this update)
+            x_b = _layer_norm(norms["body"], x_b + F.elu(out_b))
             if i == len(plans) - 1:  # the last layer's anchor and tag updates reach no output
                 break
             # tag <- its anchors (attention over A) + its body (a single edge)
