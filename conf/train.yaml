@@ -47,6 +47,8 @@ module:                  # nrio.training.module.NRIOModule
   tbptt: null            # truncated BPTT length in steps (null: whole window)
   process_noise_lr_scale: 1.0  # learning-rate factor of the learned gain's process noise (module.py)
   resolve_augmented_uls: false  # ULS solved again where an augmentation dropped ranges
+  compile: false         # the training step through torch.compile (docs/training.md, Compiling)
+  compile_backend: inductor
 augment:
   anchor_dropout: {p: 0.1, p_measurement: 0.02}
   anchor_outage: null    # multi-second loss of part of the anchors (on in experiment=tunnel)

@@ -151,6 +151,28 @@ def build_dense_graphs(
     )
 
 
+def build_padded_graphs(
+    anchors_n: Tensor,
+    ranges: Tensor,
+    mask: Tensor,
+    tags_b: Tensor,
+    tag_valid: Tensor,
+    body_x: Tensor,
+    anchor_extra: Tensor | None = None,
+) -> DenseGraphs:
+    """`build_dense_graphs` (same arguments) over every padded anchor, the anchors no tag
+    measures left in, masked: shapes that depend on the input's shapes alone, never on which
+    ranges are measured (no data-dependent branch or index), as `torch.compile` needs
+    (``module.compile``). The same outputs as the dense layout to float rounding."""
+    return DenseGraphs(
+        _anchor_features(anchors_n, ranges, anchor_extra),
+        mask & tag_valid[:, :, None],
+        tags_b,
+        tag_valid,
+        body_x,
+    )
+
+
 def build_graphs_auto(*args, **kw) -> DenseGraphs | HeteroData:
     """`build_dense_graphs` where at least half of the padded slots are measured, else
     `build_graphs` (the ``auto`` layout)."""

@@ -30,9 +30,19 @@ from torch import Tensor, nn
 
 from nrio.geometry.nominal import points_n_to_w, points_w_to_n, rotations_w_to_n
 from nrio.geometry.rotations import level_with_gravity, rotmat_to_6d, yaw_of, yaw_rotmat
-from nrio.graphs.builder import build_dense_graphs, build_graphs, build_graphs_auto
+from nrio.graphs.builder import (
+    build_dense_graphs,
+    build_graphs,
+    build_graphs_auto,
+    build_padded_graphs,
+)
 
-GRAPH_BUILDERS = {"auto": build_graphs_auto, "dense": build_dense_graphs, "sparse": build_graphs}
+GRAPH_BUILDERS = {
+    "auto": build_graphs_auto,
+    "dense": build_dense_graphs,
+    "padded": build_padded_graphs,
+    "sparse": build_graphs,
+}
 ROTATION_CORRECTIONS = ("graph", "none", "ranging")
 CORRECTION_GAINS = ("full", "learned")
 
@@ -314,7 +324,9 @@ class RangingOdometry(nn.Module):
         return p_w, pos_var
 
     # ------------------------------------------------------------------------------ step
-    def step(self, state: State, x: dict[str, Tensor]) -> tuple[State, dict[str, Tensor]]:
+    def step(
+        self, state: State, x: dict[str, Tensor], layout: str | None = None
+    ) -> tuple[State, dict[str, Tensor]]:
         """One time step for a batch of B items.
 
         Args:
@@ -324,6 +336,8 @@ class RangingOdometry(nn.Module):
                 ``uls_pos_w`` [B,3], ``uls_R_w`` [B,3,3], ``uls_valid`` [B], ``planar`` [B],
                 ``height`` [B]; for the IR variants ``imu`` [B,S,6], ``imu_dt``/``imu_mask``
                 [B,S], ``step_dt`` [B].
+            layout: the graph layout of this step (default ``graph_layout``); ``padded`` for a
+                step under `torch.compile` (`nrio.graphs.builder.build_padded_graphs`).
 
         Returns:
             the new state and the outputs ``p_w`` [B,3], ``R_w`` [B,3,3] (the estimate in W),
@@ -375,7 +389,7 @@ class RangingOdometry(nn.Module):
         extra = None
         if self.prior_residual or self.prior_gradient:
             extra = torch.cat(self._prior_features(x, p_n, R_n, anchors_n), dim=-1)
-        graph = GRAPH_BUILDERS[self.graph_layout](
+        graph = GRAPH_BUILDERS[layout or self.graph_layout](
             anchors_n / s,
             x["ranges"] / s,
             x["mask"],
@@ -499,7 +513,11 @@ class RangingOdometry(nn.Module):
 
     # ---------------------------------------------------------------------------- rollout
     def rollout(
-        self, batch: dict[str, Tensor], state: State, tbptt: int | None = None
+        self,
+        batch: dict[str, Tensor],
+        state: State,
+        tbptt: int | None = None,
+        step: Callable[[State, dict[str, Tensor]], tuple[State, dict[str, Tensor]]] | None = None,
     ) -> dict[str, Tensor]:
         """Run K steps of a batch of windows, each step's estimate being the next prior.
 
@@ -508,6 +526,8 @@ class RangingOdometry(nn.Module):
                 (``anchors_w``, ``tags_b``, ``tag_valid``, ``planar``, ``height``).
             state: the state before the first step (`initial_state`).
             tbptt: detach the recurrent state every ``tbptt`` steps (None: full BPTT).
+            step: what runs one step (default `step`; the training module passes its
+                compiled step, ``module.compile``).
 
         Returns:
             every output of `step` stacked over steps: ``p_w`` [B,K,3], ``R_w`` [B,K,3,3],
@@ -517,13 +537,14 @@ class RangingOdometry(nn.Module):
         K = batch["ranges"].shape[1]
         static = {k: batch[k] for k in STATIC_INPUTS}
         outs: dict[str, list[Tensor]] = {}
+        step = step or self.step
         for k in range(K):
             if tbptt and k and k % tbptt == 0:
                 state = {key: v.detach() for key, v in state.items()}
             x = dict(static)
             for key in self.step_inputs:
                 x[key] = batch[key][:, k]
-            state, out = self.step(state, x)
+            state, out = step(state, x)
             for key, v in out.items():
                 outs.setdefault(key, []).append(v)
         return {k: torch.stack(v, dim=1) for k, v in outs.items()}

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Callable
 
@@ -49,6 +50,14 @@ class NRIOModule(L.LightningModule):
             options ``config["prior_uls"]``): every step for the variants that read ULS, the
             first step (a window's possible start) for the others. Off: such steps keep the
             prior solved from the full ranges, which the network never meets at test time.
+        compile: run the training windows' steps through `torch.compile` (one compiled
+            `RangingOdometry.step`, reused by every step of every batch: the per-step glue of
+            small ops fused into a few kernels; docs/training.md, Compiling). The compiled step
+            builds its graphs in the ``padded`` layout (no data-dependent shapes), so a run with
+            it is not bitwise the same as one without. Validation windows and the online
+            passes run eagerly. The first training batch pays for the compilation (minutes).
+        compile_backend: `torch.compile`'s backend (``inductor``: generated C++ kernels, needs
+            a C++ compiler; ``aot_eager``: traced, no code generation, for tests).
         config: what a checkpoint must carry to rebuild the model without the run's config
             (``model``: the resolved model config, ``prior_uls``: the ULS prior's options);
             saved under ``checkpoint["nrio"]`` and read by `nrio.localizer.load_model`.
@@ -70,6 +79,8 @@ class NRIOModule(L.LightningModule):
         tbptt: int | None = None,
         process_noise_lr_scale: float = 1.0,
         resolve_augmented_uls: bool = False,
+        compile: bool = False,
+        compile_backend: str = "inductor",
         config: dict | None = None,
     ):
         super().__init__()
@@ -87,6 +98,9 @@ class NRIOModule(L.LightningModule):
         self.tbptt = tbptt
         self.process_noise_lr_scale = float(process_noise_lr_scale)
         self.resolve_augmented_uls = resolve_augmented_uls
+        self.compile = bool(compile)
+        self.compile_backend = str(compile_backend)
+        self._compiled_step = None  # built on the first training batch (`training_step_fn`)
         self.config = dict(config or {})
         self.nonfinite_guard = NonFiniteGuard(max_consecutive=3)
         self._val_sq: list[Tensor] = []
@@ -156,9 +170,24 @@ class NRIOModule(L.LightningModule):
             batch = resolve_uls(batch, changed, self.config.get("prior_uls"))
         return batch
 
+    def training_step_fn(self):
+        """What runs one step of a training window: None (the model's `step`) or, with
+        ``compile``, that step compiled, in the ``padded`` graph layout."""
+        if not self.compile:
+            return None
+        if self._compiled_step is None:
+            step = functools.partial(self.model.step, layout="padded")
+            self._compiled_step = torch.compile(
+                step, backend=self.compile_backend, dynamic=False
+            )
+        return self._compiled_step
+
     def _forward_loss(self, batch: dict[str, Tensor], train: bool):
         state = self.initial_state(batch, train)
-        out = self.model.rollout(batch, state, tbptt=self.tbptt if train else None)
+        if train:
+            out = self.model.rollout(batch, state, self.tbptt, step=self.training_step_fn())
+        else:
+            out = self.model.rollout(batch, state)
         losses = self.loss(out, batch["gt_p_w"], batch["gt_R_w"], batch["n_center"], batch["n_rot"])
         return out, losses
 
