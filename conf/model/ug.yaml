@@ -10,7 +10,7 @@ prior_residual: false  # add (range predicted from the prior - measured range) t
 prior_gradient: false  # add the Gauss-Newton gradient rows at the prior (residual x Jacobian)
 length_scale: 1.0      # metres per network length unit (set per scene by the experiment)
 residual_scale: 0.1    # metres per unit of the residual-like inputs
-graph_layout: auto     # dense | sparse | auto: how step graphs reach the GAT (speed only; fusion.py)
+graph_layout: auto     # dense | sparse | auto | padded: how step graphs reach the GAT (speed only; fusion.py)
 # true: the start's height is fused with the train flights' heights (mean, std; fitted by
 # nrio-train, carried in the checkpoint; fusion.py); a ULS height far out is metres off
 start_height_prior: false

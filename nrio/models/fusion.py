@@ -129,9 +129,11 @@ class RangingOdometry(nn.Module):
         IR's gyro, learned correction or not, leaves the tilt to drift (docs/results/README.md).
     graph_layout: how a step's graphs reach the graph network: ``dense`` (padded tensors,
         `nrio.graphs.builder.DenseGraphs`: masked softmaxes, no scatter), ``sparse``
-        (`torch_geometric` `HeteroData`) or ``auto`` (default: dense where at least half of the
+        (`torch_geometric` `HeteroData`), ``auto`` (default: dense where at least half of the
         padded slots are measured, as in an online step or an indoor batch; sparse for batches
-        of windows spread over many anchors). The same graphs and the same outputs to float
+        of windows spread over many anchors) or ``padded`` (dense without dropping the anchors
+        no tag measures: shapes that never depend on the data, for `torch.compile`,
+        ``module.compile``). The same graphs and the same outputs to float
         rounding (tests/models/test_fast_paths.py); they differ in speed only
         (bench/results.md).
     """
@@ -548,6 +550,33 @@ class RangingOdometry(nn.Module):
             for key, v in out.items():
                 outs.setdefault(key, []).append(v)
         return {k: torch.stack(v, dim=1) for k, v in outs.items()}
+
+    @staticmethod
+    def compact_anchors(batch: dict[str, Tensor], multiple: int = 4) -> dict[str, Tensor]:
+        """``batch`` with its anchor axis cut to the anchors each window measures.
+
+        Per window the anchors some range of the window measures come first (in their order),
+        the rest after; the axis keeps the most any window measures, rounded up to
+        ``multiple`` (so that a compiled step meets few shapes), never more than it had. A
+        window's steps, and so its estimates, do not change: an anchor no range measures
+        reaches no output (every layout masks it). A batch of tunnel windows measures at most
+        10 of its 36 anchors per window: the ``padded`` layout of a compiled step would
+        otherwise compute all 36.
+        """
+        seen = batch["mask"].flatten(1, 2).any(1)  # [B,A]: measured in some step, by some tag
+        A = seen.shape[1]
+        most = int(seen.sum(1).max()) if seen.numel() else 0
+        width = min(A, max(multiple, -(-most // multiple) * multiple))
+        if width >= A:
+            return batch
+        order = torch.argsort((~seen).to(torch.uint8), dim=1, stable=True)[:, :width]  # [B,W]
+        out = dict(batch)
+        out["anchors_w"] = batch["anchors_w"].gather(1, order[..., None].expand(-1, -1, 3))
+        K, M = batch["mask"].shape[1:3]
+        idx = order[:, None, None].expand(-1, K, M, -1)
+        out["ranges"] = batch["ranges"].gather(3, idx)
+        out["mask"] = batch["mask"].gather(3, idx)
+        return out
 
     def check_inputs(self, inputs: dict[str, Tensor], where: str = "the batch") -> None:
         """A clear error when an IR variant meets data without an IMU."""

@@ -53,8 +53,9 @@ class NRIOModule(L.LightningModule):
         compile: run the training windows' steps through `torch.compile` (one compiled
             `RangingOdometry.step`, reused by every step of every batch: the per-step glue of
             small ops fused into a few kernels; docs/training.md, Compiling). The compiled step
-            builds its graphs in the ``padded`` layout (no data-dependent shapes), so a run with
-            it is not bitwise the same as one without. Validation windows and the online
+            builds its graphs in the ``padded`` layout (no data-dependent shapes) over the
+            anchors each window measures (`RangingOdometry.compact_anchors`), so a run with it
+            is not bitwise the same as one without. Validation windows and the online
             passes run eagerly. The first training batch pays for the compilation (minutes).
         compile_backend: `torch.compile`'s backend (``inductor``: generated C++ kernels, needs
             a C++ compiler; ``aot_eager``: traced, no code generation, for tests).
@@ -177,15 +178,16 @@ class NRIOModule(L.LightningModule):
             return None
         if self._compiled_step is None:
             step = functools.partial(self.model.step, layout="padded")
-            self._compiled_step = torch.compile(
-                step, backend=self.compile_backend, dynamic=False
-            )
+            self._compiled_step = torch.compile(step, backend=self.compile_backend, dynamic=False)
         return self._compiled_step
 
     def _forward_loss(self, batch: dict[str, Tensor], train: bool):
         state = self.initial_state(batch, train)
-        if train:
+        if train and self.compile:  # the anchors each window measures (the padded layout)
+            batch = self.model.compact_anchors(batch)
             out = self.model.rollout(batch, state, self.tbptt, step=self.training_step_fn())
+        elif train:
+            out = self.model.rollout(batch, state, self.tbptt)
         else:
             out = self.model.rollout(batch, state)
         losses = self.loss(out, batch["gt_p_w"], batch["gt_R_w"], batch["n_center"], batch["n_rot"])

@@ -9,7 +9,13 @@ import torch
 from torch_geometric.data import HeteroData
 
 from nrio.data.synthetic import make_sequence
-from nrio.graphs.builder import DenseGraphs, build_dense_graphs, build_graphs, build_graphs_auto
+from nrio.graphs.builder import (
+    DenseGraphs,
+    build_dense_graphs,
+    build_graphs,
+    build_graphs_auto,
+    build_padded_graphs,
+)
 from nrio.localizer import _FrameULS, linear_init
 from nrio.lsq.uls import solve_poses, solve_sequence
 from nrio.models.uwb_gat import UWBGraphNet
@@ -65,6 +71,18 @@ def test_dense_gat_equals_pyg_forward(hidden, heads, layers):
         out = net(dense)
         # the same graphs: converted back, the PyG modules give the sparse layout's result
         torch.testing.assert_close(net._forward_pyg(dense.to_hetero()), ref, rtol=0, atol=0)
+    torch.testing.assert_close(out, ref, rtol=1e-5, atol=1e-5 * ref.abs().max().item())
+
+
+def test_padded_layout_keeps_every_anchor_and_equals_the_dense_one():
+    """The layout of a compiled step: the anchor no tag measured stays, masked, and changes
+    nothing."""
+    net = _net().eval()
+    padded, dense = _graph(builder=build_padded_graphs), _graph(builder=build_dense_graphs)
+    assert padded.anchor_x.shape[2] == 8 and not padded.measured[..., 5].any()
+    with torch.no_grad():
+        ref = net(dense)
+        out = net(padded)
     torch.testing.assert_close(out, ref, rtol=1e-5, atol=1e-5 * ref.abs().max().item())
 
 
