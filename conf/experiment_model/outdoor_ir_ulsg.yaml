@@ -16,3 +16,8 @@ model:
   correction_gain: learned
   start_height_prior: true
   start_pos_sigma: 2.0
+module:
+  # the training step through torch.compile (docs/training.md, Compiling; rule 28 of
+  # docs/results/decision_rules_session14.md): decision flights 0.200 m (0.196 eagerly), the
+  # default command alone done in 778 s with a cold compile cache
+  compile: true
