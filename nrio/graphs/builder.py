@@ -146,9 +146,7 @@ def build_dense_graphs(
         cols = seen.nonzero()[:, 0]
         anchors_n, ranges, measured = anchors_n[:, cols], ranges[..., cols], measured[..., cols]
         anchor_extra = None if anchor_extra is None else anchor_extra[:, :, cols]
-    return DenseGraphs(
-        _anchor_features(anchors_n, ranges, anchor_extra), measured, tags_b, tag_valid, body_x
-    )
+    return build_padded_graphs(anchors_n, ranges, measured, tags_b, tag_valid, body_x, anchor_extra)
 
 
 def build_padded_graphs(

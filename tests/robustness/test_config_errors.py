@@ -100,8 +100,9 @@ def test_one_key_sets_the_ir_variants_orientation(model, expected):
         ("outdoor", "ir_ulsg", "ranging", "mean", "learned", True),
         ("outdoor", "ir_ug", "graph", None, "full", False),
         ("outdoor", "ulsg", "graph", None, None, False),
-        ("tunnel", "ir_ulsg", "ranging", None, "full", False),  # conf/experiment_model/tunnel_ir_ulsg.yaml
-        ("tunnel", "ir_ug", "ranging", None, "full", False),  # conf/experiment_model/tunnel_ir_ug.yaml
+        # conf/experiment_model/tunnel_ir_ulsg.yaml and tunnel_ir_ug.yaml
+        ("tunnel", "ir_ulsg", "ranging", None, "full", False),
+        ("tunnel", "ir_ug", "ranging", None, "full", False),
         ("tunnel", "ulsg", "graph", None, None, False),
         ("indoor", "ir_ulsg", "graph", None, "full", False),
     ],
@@ -118,6 +119,8 @@ def test_experiment_model_defaults_reach_their_variant_alone(
     assert cfg.model.start_height_prior == height_prior
     assert cfg.model.get("start_pos_sigma", 1.0) == (2.0 if height_prior else 1.0)
     assert cfg.threads == (None if experiment == "indoor" else 1)  # small per-step ops
+    # the compiled training step: decided for outdoor IR-ULSG only (rule 28)
+    assert cfg.module.compile == (experiment == "outdoor" and model == "ir_ulsg")
     validate_config(cfg)
     if model == "ir_ulsg" and experiment != "indoor":
         cfg = _compose(
