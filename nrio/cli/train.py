@@ -31,7 +31,7 @@ from nrio.training.checkpoint_io import (
     load_checkpoint,
     newest_valid_checkpoint,
 )
-from nrio.training.module import NRIOModule
+from nrio.training.module import NRIOModule, check_compile_backend
 from nrio.training.online import ModelMethod, checked_rotation_correction
 from nrio.training.prepare import height_prior
 
@@ -126,6 +126,11 @@ def run(cfg: DictConfig, run_dir: Path) -> dict[str, float]:
     log.info("resolved config:\n%s", OmegaConf.to_yaml(cfg, resolve=True))
 
     dm, module, trainer = build(cfg)
+    if module.compile:  # fails here rather than at the first batch (no compiler, no backend)
+        try:
+            check_compile_backend(module.compile_backend)
+        except ValueError as e:
+            raise ConfigError("module.compile_backend", str(e)) from None
     eval_rotation = checked_rotation_correction(  # a bad value fails before training
         module.model, cfg.evaluate.get("rotation_correction"), "evaluate.rotation_correction"
     )

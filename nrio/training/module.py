@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import functools
 import math
+import os
+import shutil
 from collections.abc import Callable
 
 import lightning as L
@@ -17,6 +19,25 @@ from nrio.models.fusion import RangingOdometry
 from nrio.training.guards import NonFiniteGuard
 from nrio.training.losses import CombinedLoss
 from nrio.training.prepare import resolve_uls
+
+CXX_COMPILERS = ("c++", "g++", "clang++")
+
+
+def check_compile_backend(backend: str) -> None:
+    """A ValueError, before any training, where ``module.compile`` cannot run ``backend``:
+    an unknown backend, or ``inductor`` without a C++ compiler (``$CXX`` or one of
+    `CXX_COMPILERS` on the PATH), which it would otherwise report at the first batch."""
+    known = torch._dynamo.list_backends(exclude_tags=())
+    if backend not in known:
+        raise ValueError(f"unknown torch.compile backend {backend!r}; one of {sorted(known)}")
+    if backend == "inductor":
+        cxx = os.environ.get("CXX")
+        if not (cxx and shutil.which(cxx)) and not any(map(shutil.which, CXX_COMPILERS)):
+            raise ValueError(
+                "the inductor backend generates C++ and no C++ compiler was found ($CXX, "
+                f"{', '.join(CXX_COMPILERS)}): install one, set module.compile=false, or "
+                "module.compile_backend=aot_eager (traced, not faster)"
+            )
 
 
 class NRIOModule(L.LightningModule):

@@ -95,3 +95,26 @@ def test_an_evaluation_rotation_correction_the_variant_cannot_take_fails_before_
     with pytest.raises(ConfigError, match="evaluate.rotation_correction: .*needs an IMU variant"):
         run(cfg, tmp_path)
     assert not (tmp_path / "checkpoints").exists()  # nothing was trained
+
+
+@pytest.mark.parametrize(
+    "backend, message",
+    [
+        ("nope", "unknown torch.compile backend 'nope'"),
+        ("inductor", "no C\\+\\+ compiler was found"),
+    ],
+)
+def test_a_compiled_step_that_cannot_run_fails_before_training(
+    backend, message, tiny_root, tmp_path, monkeypatch
+):
+    """``module.compile``: an unknown backend, or inductor on a machine without a C++ compiler,
+    is a config error naming the key, before any work (not a traceback at the first batch)."""
+    import shutil
+
+    monkeypatch.delenv("CXX", raising=False)
+    monkeypatch.setattr(shutil, "which", lambda name: None)  # no compiler on the PATH
+    over = ["model=ulsg", "module.compile=true", f"module.compile_backend={backend}"]
+    cfg = _compose(_tiny(tiny_root, *over))
+    with pytest.raises(ConfigError, match=f"module.compile_backend: .*{message}"):
+        run(cfg, tmp_path)
+    assert not (tmp_path / "checkpoints").exists()  # nothing was trained
