@@ -14,7 +14,13 @@ from torchdata.stateful_dataloader import StatefulDataLoader
 
 from nrio.data.splits import load_splits
 from nrio.lsq.bias import PairBias
-from nrio.training.prepare import IMU_KEYS, STATIC_KEYS, STEP_KEYS, prepare_sequence
+from nrio.training.prepare import (
+    IMU_KEYS,
+    STATIC_KEYS,
+    STEP_KEYS,
+    imu_slots_used,
+    prepare_sequence,
+)
 
 
 class WindowDataset(Dataset):
@@ -118,10 +124,10 @@ class EpochShuffleSampler(Sampler[int]):
 def collate_windows(items: list[dict[str, Tensor]]) -> dict[str, Tensor]:
     """Stack items, padding tags (M), anchors (A) and IMU samples per step (S) to the largest
     of the batch (padding is masked: ``mask``, ``tag_valid``, ``imu_mask``); S is the most
-    samples any step of the batch holds."""
+    samples any step of the batch holds (`imu_slots_used`)."""
     M = max(it["tags_b"].shape[0] for it in items)
     A = max(it["anchors_w"].shape[0] for it in items)
-    S = max((it["imu"].shape[1] for it in items if "imu" in it), default=0)
+    S = max((imu_slots_used(it["imu_mask"]) for it in items if "imu_mask" in it), default=0)
     keys = set(items[0])
     for it in items[1:]:
         if set(it) != keys:
@@ -143,18 +149,11 @@ def collate_windows(items: list[dict[str, Tensor]]) -> dict[str, Tensor]:
             elif key == "tag_valid":
                 v = torch.nn.functional.pad(v, (0, M - v.shape[0]))
             elif key == "imu":  # [K, s, 6]
-                v = torch.nn.functional.pad(v, (0, 0, 0, S - v.shape[1]))
+                v = torch.nn.functional.pad(v[:, :S], (0, 0, 0, S - min(S, v.shape[1])))
             elif key in IMU_KEYS:  # [K, s]
-                v = torch.nn.functional.pad(v, (0, S - v.shape[1]))
+                v = torch.nn.functional.pad(v[:, :S], (0, S - min(S, v.shape[1])))
             vals.append(v)
         out[key] = torch.stack(vals)
-    if "imu_mask" in out:  # a sequence's steps are padded to its longest step, which a window
-        # may not hold (one 9 s gap in a tunnel flight: 180 slots, every window's steps 20):
-        # cut to the batch's longest step. The samples fill each step's first slots, and the
-        # padding is zeros the IR masks out, so the cut changes no value.
-        S_used = max(int(out["imu_mask"].sum(-1).max()), 1)
-        for key in IMU_KEYS:
-            out[key] = out[key][:, :, :S_used]
     return out
 
 

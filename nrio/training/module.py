@@ -206,9 +206,8 @@ class NRIOModule(L.LightningModule):
         state = self.initial_state(batch, train)
         if train and self.compile:  # the anchors each window measures (the padded layout)
             batch = self.model.compact_anchors(batch)
+        if train:
             out = self.model.rollout(batch, state, self.tbptt, step=self.training_step_fn())
-        elif train:
-            out = self.model.rollout(batch, state, self.tbptt)
         else:
             out = self.model.rollout(batch, state)
         losses = self.loss(out, batch["gt_p_w"], batch["gt_R_w"], batch["n_center"], batch["n_rot"])

@@ -16,7 +16,7 @@ from nrio.data.trajectory import Trajectory
 from nrio.geometry.rotations import pr_to_poses, yaw_rotmat
 from nrio.lsq.bias import PairBias
 from nrio.models.fusion import STATIC_INPUTS, RangingOdometry
-from nrio.training.prepare import IMU_KEYS, first_valid_uls, prepare_sequence
+from nrio.training.prepare import IMU_KEYS, first_valid_uls, imu_slots_used, prepare_sequence
 
 
 def run_online(
@@ -85,10 +85,9 @@ def run_online_many(
         x = dict(static)
         for key in keys:
             x[key] = batch[key][:, k]
-        if "imu_mask" in x:  # the step's samples only (the padding is masked: no value changes)
-            s_used = max(int(x["imu_mask"].sum(-1).max()), 1)
-            for key in IMU_KEYS:
-                x[key] = x[key][:, :s_used]
+        if "imu_mask" in x:  # this step's samples only (the rest is masked padding)
+            s = imu_slots_used(x["imu_mask"])
+            x.update({key: x[key][:, :s] for key in IMU_KEYS})
         state, _ = model.step(state, x)
         ps[:, k], Rs[:, k] = state["p"], state["R"]
     model.train(was_training)

@@ -29,6 +29,16 @@ STEP_KEYS = (
     "imu_mask",
 )
 IMU_KEYS = ("imu", "imu_dt", "imu_mask")  # [T, S, ...]: padded to the batch's largest S
+
+
+def imu_slots_used(imu_mask: Tensor) -> int:
+    """The most IMU samples any step of ``imu_mask`` [..., S] holds (at least 1): the slots
+    worth keeping. A step's samples fill its first slots (`imu_per_step`) and the rest is zero
+    padding the IR masks out, so cutting it changes no value; a sequence pads every step to
+    its longest (one 9 s gap in a tunnel flight: 180 slots where its steps hold 20)."""
+    return max(int(imu_mask.sum(-1).max()), 1) if imu_mask.numel() else 1
+
+
 STATIC_KEYS = ("anchors_w", "tags_b", "tag_valid", "planar", "height", "side", "num_anchors")
 
 
