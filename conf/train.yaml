@@ -30,8 +30,10 @@ windows:                 # the datamodule (datamodules.WindowDataModule)
   val_window: 64
   num_workers: 0
 # mean | median: the models (and their ULS prior) read every range minus a constant bias per
-# tag-anchor pair fitted on data.train against ground truth, as ULS-calib does; the fitted
-# table goes into the checkpoints (nrio-predict, Localizer). null: raw ranges (the paper's).
+# tag-anchor pair fitted on data.train against ground truth, as ULS-calib does; installation:
+# the anchors' positions fitted with the pair biases (docs/training.md, Range calibration);
+# the fitted table goes into the checkpoints (nrio-predict, Localizer). null: raw ranges (the
+# paper's).
 range_bias: null
 prior_uls:               # the least-squares prior of ULSG (nrio.lsq.uls.solve_poses)
   residual: squared

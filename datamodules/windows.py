@@ -171,7 +171,9 @@ class WindowDataModule(L.LightningDataModule):
         range_bias: ``"mean"`` / ``"median"``: fit a constant bias per tag-anchor pair on the
             train split against its ground truth (`nrio.lsq.bias.PairBias`, as ULS-calib) and
             remove it from every split's ranges before they are prepared (``range_bias`` holds
-            the fitted table; ``sequences`` keep the raw ranges, for the baselines); None: off.
+            the fitted table; ``sequences`` keep the raw ranges, for the baselines);
+            ``"installation"``: also fit each anchor's position and move the anchors of every
+            split by it; None: off.
         num_workers: DataLoader workers (0: in the main process, deterministic and cheap here).
         seed: seed of the training shuffle (epoch ``e`` is shuffled by ``(seed, e)`` alone).
 

@@ -141,7 +141,10 @@ class TrainerSchema:
     max_epochs: int | None = _f(10, _EPOCHS)
 
 
-_RANGE_BIAS = ("null, 'mean' or 'median'", lambda v: v in ("mean", "median"))
+_RANGE_BIAS = (
+    "null, 'mean', 'median' or 'installation'",
+    lambda v: v in ("mean", "median", "installation"),
+)
 _IR_ROTATION = ("null, 'graph', 'none' or 'ranging'", lambda v: v in ("graph", "none", "ranging"))
 
 

@@ -14,7 +14,9 @@ from: `step` returns the ULS pose and `valid` is False.
 
 A model trained with ``range_bias`` (ranges corrected per tag-anchor pair) needs the ids of the
 tags and anchors, in the order of ``tags_b`` / ``anchors_w``, to look its biases up:
-``Localizer.from_checkpoint(ckpt, anchors_w, tags_b, tag_ids, anchor_ids)``.
+``Localizer.from_checkpoint(ckpt, anchors_w, tags_b, tag_ids, anchor_ids)``; with
+``range_bias=installation`` the surveyed ``anchors_w`` are moved by the offsets the training
+fitted.
 
 The one-frame ULS runs in numpy (`nrio.lsq.frame.FrameSolver` from the linear initialisation
 of `solve_poses`, ported in `linear_init`): `solve_poses` is built for many frames, and on one
@@ -147,7 +149,7 @@ class Localizer:
     ) -> Localizer:
         """A trained checkpoint as a Localizer. ``tag_ids`` / ``anchor_ids`` (in the order of
         ``tags_b`` / ``anchors_w``) are needed by a model trained with ``range_bias``: its
-        per-pair biases are looked up by them."""
+        per-pair biases (and anchor offsets, ``installation``) are looked up by them."""
         model, info = load_model(path)
         kw.setdefault("uls", info.get("prior_uls") or {})
         bias = PairBias.from_records(info.get("range_bias"))
@@ -160,6 +162,8 @@ class Localizer:
             if len(tag_ids) != len(tags_b) or len(anchor_ids) != len(anchors_w):
                 raise ValueError("tag_ids / anchor_ids must match tags_b / anchors_w in length")
             kw["range_bias"] = bias.table_for(list(tag_ids), list(anchor_ids))
+            # range_bias=installation: the anchors where the training fitted them
+            anchors_w = np.asarray(anchors_w, np.float64) + bias.anchor_offsets_for(anchor_ids)
         return cls(model, anchors_w, tags_b, **kw)
 
     def reset(self) -> None:

@@ -5,6 +5,7 @@
 defaults:
   - /method@baselines.eskf: eskf   # the classical UWB+IMU peer (docs/eskf.md)
   - /method@baselines.eskf_calib: eskf_calib   # ... on ranges corrected per pair
+  - /method@baselines.eskf_inst: eskf_inst     # ... and on anchors moved where train fits them
   - override /data: sim_outdoor
   - override /model: ir_ulsg
 # one torch thread: the IR variants' per-step ops are small (timings: docs/training.md, Threads)

@@ -494,7 +494,9 @@ class ESKF:
         uls: options of the ULS solver used to initialise (``nrio.baselines.uls.ULS``).
         pair_bias: ``mean`` / ``median``: remove a constant bias per tag-anchor pair fitted on
             the training split (`nrio.lsq.bias.PairBias`, as ULS-calib) from every range, the
-            ULS start included, before the noise is learned or the filter runs; None: off.
+            ULS start included, before the noise is learned or the filter runs;
+            ``installation``: also move each anchor where the training split fits it
+            (ESKF-inst); None: off.
     """
 
     def __init__(

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import numpy as np
 import torch
 
 from nrio.data.sequence import Sequence
@@ -46,11 +45,12 @@ class ULS:
     def fit(self, train: list[Sequence]) -> ULS:
         return self
 
-    def ranges_of(self, seq: Sequence) -> np.ndarray:
-        return seq.ranges
+    def prepared(self, seq: Sequence) -> Sequence:
+        """The sequence the solver reads (ULS-calib: its ranges and anchors calibrated)."""
+        return seq
 
     def estimate(self, seq: Sequence) -> Trajectory:
-        res = solve_sequence(seq, ranges=self.ranges_of(seq), **self.solver_kw)
+        res = solve_sequence(self.prepared(seq), **self.solver_kw)
         valid = res.valid.numpy()
         poses = hold_last_valid(res.poses.double().numpy(), valid)
         info = {
@@ -62,7 +62,9 @@ class ULS:
 
 
 class ULSCalib(ULS):
-    """ULS after subtracting a constant per tag-anchor pair bias fitted on the training split."""
+    """ULS after subtracting a constant per tag-anchor pair bias fitted on the training split
+    (``bias_estimator``: median, mean, or installation: the anchors' positions fitted too;
+    `nrio.lsq.bias.PairBias`)."""
 
     needs_training = True
 
@@ -76,7 +78,7 @@ class ULSCalib(ULS):
         self.fitted = True
         return self
 
-    def ranges_of(self, seq: Sequence) -> np.ndarray:
+    def prepared(self, seq: Sequence) -> Sequence:
         if not self.fitted:
             raise RuntimeError(f"{self.name}: call fit() on the training sequences first")
-        return self.bias.correct(seq)
+        return self.bias.corrected(seq)

@@ -63,7 +63,7 @@ def test_unknown_keys_are_rejected_by_hydra_struct_mode(override):
         ("threads=0", "threads", "> 0"),
         ("threads=2", None, None),
         ("ckpt_path=3", "ckpt_path", "string"),
-        ("range_bias=max", "range_bias", "'mean' or 'median'"),
+        ("range_bias=max", "range_bias", "'median' or 'installation'"),
         ("range_bias=mean", None, None),
         ("+ir_rotation_correction=yaw", "ir_rotation_correction", "'ranging'"),
     ],

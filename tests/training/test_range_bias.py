@@ -1,5 +1,6 @@
-"""``range_bias``: per tag-anchor pair biases fitted on the train split and removed from every
-range the models read, in training, the online passes, nrio-predict and the Localizer."""
+"""``range_bias``: per tag-anchor pair biases (and, ``installation``, the anchors' positions)
+fitted on the train split and removed from every range the models read, in training, the online
+passes, nrio-predict and the Localizer."""
 
 from __future__ import annotations
 
@@ -17,21 +18,29 @@ from nrio.config import config_dir
 from nrio.config_schema import ConfigError
 from nrio.data.folder import read_sequence, write_sequence
 from nrio.data.synthetic import make_sequence
+from nrio.geometry.poses import tag_positions_w
 from nrio.localizer import Localizer, load_model
-from nrio.lsq.bias import PairBias
+from nrio.lsq.bias import PairBias, range_errors
 from nrio.training.online import run_online
 from nrio.training.prepare import prepare_sequence, step_durations
 from tests.training.test_localizer_predict import _train_overrides, stream
 
 # the installation's constant bias per pair (m), the same in every sequence, as real hardware
 BIAS = 0.05 + 0.25 * np.random.default_rng(7).random((3, 6))
+# the surveyed anchors' errors (m): surveyed = true + SURVEY
+SURVEY = 0.08 * np.random.default_rng(8).standard_normal((6, 3))
 
 
-def _biased(seed: int, name: str):
-    seq = make_sequence(T=80, planar=False, noise=0.01, seed=seed, name=name, with_imu=True)
+def _biased(seed: int, name: str, survey: bool = False, T: int = 80):
+    """A sequence whose ranges carry BIAS; with ``survey`` its anchors are given with SURVEY's
+    errors (the ranges stay those of the true anchors)."""
+    seq = make_sequence(T=T, planar=False, noise=0.01, seed=seed, name=name, with_imu=True)
     seq.imu[:, 2] += 9.81
     assert seq.ranges.shape[1:] == BIAS.shape
-    return dataclasses.replace(seq, ranges=np.where(seq.mask, seq.ranges + BIAS, 0.0))
+    anchors = seq.anchors_w + SURVEY if survey else seq.anchors_w
+    return dataclasses.replace(
+        seq, ranges=np.where(seq.mask, seq.ranges + BIAS, 0.0), anchors_w=anchors
+    )
 
 
 def _overrides(root: Path, *extra: str) -> list[str]:
@@ -42,10 +51,10 @@ def _overrides(root: Path, *extra: str) -> list[str]:
 def trained(tmp_path_factory):
     root = tmp_path_factory.mktemp("biased")
     for i, name in enumerate(("a", "b", "c")):
-        write_sequence(_biased(i, name), root / name)
+        write_sequence(_biased(i, name, survey=True), root / name)
     run_dir = tmp_path_factory.mktemp("run")
     with initialize_config_dir(config_dir=config_dir(), version_base="1.3"):
-        cfg = compose("train", overrides=_overrides(root, "range_bias=mean"))
+        cfg = compose("train", overrides=_overrides(root, "range_bias=installation"))
     metrics = train.run(cfg, run_dir)
     return root, run_dir, metrics
 
@@ -67,6 +76,54 @@ def test_pair_bias_records_round_trip_and_correct_a_copy():
     assert (table[1] == 0).all()
 
 
+def test_installation_fits_the_anchors_survey_errors_and_the_pair_biases():
+    # 22 s: a full circle, so that every anchor is seen from every side
+    seqs = [_biased(i, n, survey=True, T=220) for i, n in enumerate("abc")]
+    mean = PairBias("mean").fit(seqs)
+    inst = PairBias("installation").fit(seqs)
+    offsets = inst.anchor_offsets_for(seqs[0].anchor_ids)
+    # true = surveyed + offset; the circle's heights vary by 0.6 m only, so the offsets'
+    # components along the mean anchor-to-tag directions trade against the pair biases to 2 cm
+    np.testing.assert_allclose(offsets, -SURVEY, atol=0.03)
+    np.testing.assert_allclose(inst.table(seqs[0]), BIAS, atol=0.03)
+
+    def residual(bias):  # RMS of the corrected ranges against the corrected geometry
+        out = []
+        for seq in seqs:
+            fixed = bias.corrected(seq)
+            out.append(range_errors(fixed)[seq.mask])
+        return float(np.sqrt(np.mean(np.concatenate(out) ** 2)))
+
+    assert residual(inst) < 0.02 < residual(mean)  # noise 0.01 m; a constant cannot fit
+    moved = inst.corrected(seqs[0])
+    np.testing.assert_allclose(moved.anchors_w, seqs[0].anchors_w + offsets)
+    back = PairBias.from_records(inst.to_records())
+    np.testing.assert_array_equal(back.table(seqs[0]), inst.table(seqs[0]))
+    np.testing.assert_array_equal(back.anchor_offsets_for(seqs[0].anchor_ids), offsets)
+    assert mean.anchor_offsets_for(seqs[0].anchor_ids).any() == False  # noqa: E712
+    with pytest.raises(ValueError, match="range_bias anchors"):
+        PairBias.from_records({"pairs": [], "anchors": [["a0", 0.1]]})
+    with pytest.raises(ValueError, match="installation"):
+        PairBias("nearest")
+
+
+def test_installation_keeps_an_anchor_seen_from_one_direction_at_its_survey():
+    """An offset the ranges cannot tell from the pair biases stays 0 (the prior), not noise."""
+    seq = _biased(0, "a", survey=True)
+    far = dataclasses.replace(seq, anchors_w=seq.anchors_w.copy())
+    far.anchors_w[0] = far.anchors_w[0] + np.array([500.0, 0.0, 0.0])
+    far = dataclasses.replace(
+        far, ranges=np.where(far.mask, range_errors(far) * 0 + _true_ranges(far) + 0.1, 0.0)
+    )
+    inst = PairBias("installation").fit([far])
+    assert abs(inst.anchor_offsets_for(far.anchor_ids)[0, 0]) < 0.01
+
+
+def _true_ranges(seq):
+    q = tag_positions_w(seq.gt_at_steps(), seq.tags_b)
+    return np.linalg.norm(q[:, :, None, :] - seq.anchors_w[None, None], axis=-1)
+
+
 def test_prepared_ranges_and_uls_prior_read_the_corrected_ranges():
     seq = _biased(0, "a")
     bias = PairBias("mean").fit([seq])
@@ -84,8 +141,13 @@ def test_the_checkpoint_carries_the_table_and_predict_applies_it(trained, tmp_pa
     root, run_dir, metrics = trained
     ckpt = run_dir / "checkpoints" / "last.ckpt"
     _, info = load_model(ckpt)
-    table = PairBias.from_records(info["range_bias"]).table(read_sequence(root / "a"))
-    np.testing.assert_allclose(table, BIAS, atol=0.01)
+    bias = PairBias.from_records(info["range_bias"])
+    seq = read_sequence(root / "a")  # data.train
+    fitted = PairBias("installation").fit([seq])
+    np.testing.assert_allclose(bias.table(seq), fitted.table(seq), atol=1e-12)
+    offsets = bias.anchor_offsets_for(seq.anchor_ids)
+    np.testing.assert_allclose(offsets, fitted.anchor_offsets_for(seq.anchor_ids), atol=1e-12)
+    assert np.abs(offsets).max() > 0.02
     with initialize_config_dir(config_dir=config_dir(), version_base="1.3"):
         cfg = compose("predict", overrides=[f"ckpt={ckpt}", f"data.root={root}", "data.test=[c]"])
     again = predict.run(cfg, tmp_path)
