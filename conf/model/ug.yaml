@@ -8,6 +8,13 @@ use_ls: false          # ULSG: add the ULS x, y in N to the body node
 ls_rotation: false     # with use_ls: also the ULS orientation in N (not in the paper)
 prior_residual: false  # add (range predicted from the prior - measured range) to anchor nodes
 prior_gradient: false  # add the Gauss-Newton gradient rows at the prior (residual x Jacobian)
+# add to the body node the position step (and its variance) of one Gauss-Newton update of the
+# prior by the step's ranges (fusion.py); range std, Huber threshold and, without the learned
+# gain, the prior's std (m)
+prior_gn_step: false
+gn_range_sigma: 0.1
+gn_huber: 0.3
+gn_prior_sigma: 0.3
 length_scale: 1.0      # metres per network length unit (set per scene by the experiment)
 residual_scale: 0.1    # metres per unit of the residual-like inputs
 graph_layout: auto     # dense | sparse | auto | padded: how step graphs reach the GAT (speed only; fusion.py)

@@ -79,6 +79,17 @@ class RangingOdometry(nn.Module):
         J^T r, so a correction of the heading is a linear function of what the graph pools;
         from ``prior_residual``'s inputs the network would have to learn the cross product
         of the rotated lever arm with u itself.
+    prior_gn_step: add to the body node the position step of one Gauss-Newton (Kalman)
+        update of the prior by this step's ranges, in N: ``(J^T W J + Lambda)^-1 J^T W r``
+        with J the anchor-to-tag unit vectors at the prior, r the range residuals, W Huber
+        weights (``gn_huber``) over ``gn_range_sigma``^2 and Lambda the prior's information
+        (1 / P per axis with ``correction_gain="learned"``, else 1 / ``gn_prior_sigma``^2),
+        and the log of the update's variance per axis (6 numbers, in ``residual_scale``
+        units). What a filter would do with the ranges, handed to the network: from the
+        per-anchor residuals of ``prior_residual`` it would have to learn to invert J^T W J
+        itself, and inside the anchors' hull its corrections stayed 3 x the ESKF's error
+        (docs/results/README.md, session 15).
+    gn_range_sigma, gn_huber, gn_prior_sigma: m; see ``prior_gn_step``.
     length_scale: metres per unit of the networks' length inputs and outputs (≈ the scene's
         radius), so that indoor and tunnel inputs have similar magnitudes.
     residual_scale: metres per unit of the small error-like inputs (range residuals at the
@@ -147,6 +158,10 @@ class RangingOdometry(nn.Module):
         ls_rotation: bool = False,
         prior_residual: bool = False,
         prior_gradient: bool = False,
+        prior_gn_step: bool = False,
+        gn_range_sigma: float = 0.1,
+        gn_huber: float = 0.3,
+        gn_prior_sigma: float = 0.3,
         length_scale: float = 1.0,
         residual_scale: float = 0.1,
         velocity_gain: float = 0.2,
@@ -170,6 +185,14 @@ class RangingOdometry(nn.Module):
         self.ls_rotation = ls_rotation and use_ls
         self.prior_residual = prior_residual
         self.prior_gradient = prior_gradient
+        self.prior_gn_step = bool(prior_gn_step)
+        if not (gn_range_sigma > 0 and gn_huber > 0 and gn_prior_sigma > 0):
+            raise ValueError(
+                "gn_range_sigma, gn_huber and gn_prior_sigma must be > 0, not "
+                f"{gn_range_sigma!r}, {gn_huber!r}, {gn_prior_sigma!r}"
+            )
+        self.gn_range_sigma, self.gn_huber = float(gn_range_sigma), float(gn_huber)
+        self.gn_prior_sigma = float(gn_prior_sigma)
         self.length_scale = float(length_scale)
         self.residual_scale = float(residual_scale)
         if inertial is not None and not isinstance(inertial, nn.Module):
@@ -196,7 +219,7 @@ class RangingOdometry(nn.Module):
         if self.start_height_prior:  # (mean, std) of the train flights' heights, in W (m)
             self.register_buffer("start_height", torch.full((2,), float("nan")))
         body_dim = POSE_DIM + (5 if use_ls else 0) + (6 if self.ls_rotation else 0) + feat_dim
-        body_dim += 3 * int(self.learned_gain)
+        body_dim += 3 * int(self.learned_gain) + 6 * int(self.prior_gn_step)
         graph_kw = {"out_dim": 9} if self.learned_gain else {}
         self.graph_net = graph_net(
             anchor_dim=ANCHOR_DIM + 4 * int(prior_residual) + 6 * int(prior_gradient),
@@ -388,6 +411,13 @@ class RangingOdometry(nn.Module):
             if self.ls_rotation:
                 body.append(rotmat_to_6d(rotations_w_to_n(x["uls_R_w"], Rn)) * valid)
         body += feats
+        if self.prior_gn_step:
+            var = P if self.learned_gain else torch.full_like(p_n, self.gn_prior_sigma**2)
+            step, post_var = self._gn_step(x, p_n, R_n, anchors_n, var)
+            body += [
+                step.clamp(-1.0, 1.0) / self.residual_scale,
+                torch.log(post_var / self.residual_scale**2).clamp(-10.0, 10.0) / 5.0,
+            ]
         extra = None
         if self.prior_residual or self.prior_gradient:
             extra = torch.cat(self._prior_features(x, p_n, R_n, anchors_n), dim=-1)
@@ -486,17 +516,39 @@ class RangingOdometry(nn.Module):
         bound = self.max_heading_step
         return step.clamp(-bound, bound)
 
+    @staticmethod
+    def _prior_geometry(
+        x: dict[str, Tensor], p_n: Tensor, R_n: Tensor, anchors_n: Tensor
+    ) -> tuple[Tensor, Tensor]:
+        """The range residuals [B,M,A] at the prior (0 where not measured) and the
+        anchor-to-tag unit vectors [B,M,A,3] (d range / d tag position), in N."""
+        tags_n = (R_n[:, None] @ x["tags_b"][..., None])[..., 0] + p_n[:, None]  # [B,M,3]
+        diff = tags_n[:, :, None] - anchors_n[:, None]  # [B,M,A,3]
+        pred = diff.norm(dim=-1).clamp_min(1e-6)  # [B,M,A]
+        return (x["ranges"] - pred) * x["mask"], diff / pred[..., None]
+
+    def _gn_step(
+        self, x: dict[str, Tensor], p_n: Tensor, R_n: Tensor, anchors_n: Tensor, var: Tensor
+    ) -> tuple[Tensor, Tensor]:
+        """``prior_gn_step``: the position step [B,3] and its variance per axis [B,3], in N, of
+        one Huber-weighted Gauss-Newton update of the prior (variance ``var`` [B,3])."""
+        r, u = self._prior_geometry(x, p_n, R_n, anchors_n)
+        m = (x["mask"] & x["tag_valid"][..., None]).to(p_n.dtype)
+        w = m * (self.gn_huber / r.abs().clamp_min(self.gn_huber)) / self.gn_range_sigma**2
+        u = u.flatten(1, 2)  # [B,MA,3]
+        w = w.flatten(1)[..., None]
+        H = (u * w).transpose(1, 2) @ u + torch.diag_embed(1.0 / var.clamp_min(1e-8))
+        g = ((u * w) * r.flatten(1)[..., None]).sum(1)  # [B,3]
+        H_inv = torch.linalg.inv(H)
+        return (H_inv @ g[..., None])[..., 0], torch.diagonal(H_inv, dim1=-2, dim2=-1)
+
     def _prior_features(
         self, x: dict[str, Tensor], p_n: Tensor, R_n: Tensor, anchors_n: Tensor
     ) -> list[Tensor]:
         """Per-measurement [B,M,A,*] inputs of a Gauss-Newton step at the prior (in N)."""
         tags_b = x["tags_b"]
-        tags_n = (R_n[:, None] @ tags_b[..., None])[..., 0] + p_n[:, None]  # [B,M,3]
-        diff = tags_n[:, :, None] - anchors_n[:, None]  # [B,M,A,3]
-        pred = diff.norm(dim=-1).clamp_min(1e-6)  # [B,M,A]
-        resid = ((x["ranges"] - pred) * x["mask"]).clamp(-1.0, 1.0)[..., None]
-        resid = resid / self.residual_scale
-        u = diff / pred[..., None]  # d range / d tag position
+        resid, u = self._prior_geometry(x, p_n, R_n, anchors_n)
+        resid = resid.clamp(-1.0, 1.0)[..., None] / self.residual_scale
         feats = [resid, u] if self.prior_residual else []
         if self.prior_gradient:
             # d range / d body-frame rotation vector: t x (R^T u), per unit of lever arm
