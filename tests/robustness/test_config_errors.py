@@ -94,21 +94,21 @@ def test_one_key_sets_the_ir_variants_orientation(model, expected):
 
 
 @pytest.mark.parametrize(
-    "experiment, model, rotation, bias, gain, height_prior",
+    "experiment, model, rotation, bias, gain, height_prior, gn_step",
     [
         # conf/experiment_model/outdoor_ir_ulsg.yaml
-        ("outdoor", "ir_ulsg", "ranging", "mean", "learned", True),
-        ("outdoor", "ir_ug", "graph", None, "full", False),
-        ("outdoor", "ulsg", "graph", None, None, False),
+        ("outdoor", "ir_ulsg", "ranging", "installation", "learned", True, True),
+        ("outdoor", "ir_ug", "graph", None, "full", False, False),
+        ("outdoor", "ulsg", "graph", None, None, False, False),
         # conf/experiment_model/tunnel_ir_ulsg.yaml and tunnel_ir_ug.yaml
-        ("tunnel", "ir_ulsg", "ranging", None, "full", False),
-        ("tunnel", "ir_ug", "ranging", None, "full", False),
-        ("tunnel", "ulsg", "graph", None, None, False),
-        ("indoor", "ir_ulsg", "graph", None, "full", False),
+        ("tunnel", "ir_ulsg", "ranging", None, "full", False, False),
+        ("tunnel", "ir_ug", "ranging", None, "full", False, False),
+        ("tunnel", "ulsg", "graph", None, None, False, False),
+        ("indoor", "ir_ulsg", "graph", None, "full", False, False),
     ],
 )
 def test_experiment_model_defaults_reach_their_variant_alone(
-    experiment, model, rotation, bias, gain, height_prior
+    experiment, model, rotation, bias, gain, height_prior, gn_step
 ):
     """conf/experiment_model/<experiment>_<model>.yaml sets what one experiment decided for one
     variant; the other variants and experiments keep theirs, and the command line wins."""
@@ -118,6 +118,7 @@ def test_experiment_model_defaults_reach_their_variant_alone(
     assert cfg.model.get("correction_gain") == gain
     assert cfg.model.start_height_prior == height_prior
     assert cfg.model.get("start_pos_sigma", 1.0) == (2.0 if height_prior else 1.0)
+    assert cfg.model.prior_gn_step == gn_step
     assert cfg.threads == (None if experiment == "indoor" else 1)  # small per-step ops
     # the compiled training step: decided for outdoor IR-ULSG only (rule 28)
     assert cfg.module.compile == (experiment == "outdoor" and model == "ir_ulsg")

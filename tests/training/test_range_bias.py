@@ -54,7 +54,11 @@ def trained(tmp_path_factory):
         write_sequence(_biased(i, name, survey=True), root / name)
     run_dir = tmp_path_factory.mktemp("run")
     with initialize_config_dir(config_dir=config_dir(), version_base="1.3"):
-        cfg = compose("train", overrides=_overrides(root, "range_bias=installation"))
+        # as experiment=outdoor model=ir_ulsg: the calibration and the Gauss-Newton input
+        cfg = compose(
+            "train",
+            overrides=_overrides(root, "range_bias=installation", "model.prior_gn_step=true"),
+        )
     metrics = train.run(cfg, run_dir)
     return root, run_dir, metrics
 
