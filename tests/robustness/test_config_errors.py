@@ -101,7 +101,7 @@ def test_one_key_sets_the_ir_variants_orientation(model, expected):
         ("outdoor", "ir_ug", "graph", None, "full", False, False),
         ("outdoor", "ulsg", "graph", None, None, False, False),
         # conf/experiment_model/tunnel_ir_ulsg.yaml and tunnel_ir_ug.yaml
-        ("tunnel", "ir_ulsg", "ranging", None, "full", False, False),
+        ("tunnel", "ir_ulsg", "ranging", None, "full", False, True),
         ("tunnel", "ir_ug", "ranging", None, "full", False, False),
         ("tunnel", "ulsg", "graph", None, None, False, False),
         ("indoor", "ir_ulsg", "graph", None, "full", False, False),
