@@ -149,6 +149,7 @@ def recovery_times(
     reference: float,
     window_s: float = 1.0,
     factor: float = 1.5,
+    or_before: bool = False,
 ) -> list[float]:
     """Seconds each missing-anchor window takes to recover after the anchors return.
 
@@ -156,6 +157,10 @@ def recovery_times(
     mean of ``err`` is back within ``factor`` × ``reference`` (the normal-condition RMSE of the
     same sequence); 0 if it never left. A window that does not recover before the sequence
     ends counts the remaining time. Windows ending with the sequence are not counted.
+
+    ``or_before``: the bar is the larger of that and the trailing mean just before the window
+    began (the error the anchors' return can be asked to restore): a window entered with an
+    error already above ``factor`` × ``reference`` is not charged for it.
     """
     t, err, missing = np.asarray(t), np.asarray(err, float), np.asarray(missing, bool)
     if len(t) == 0 or not missing.any():
@@ -166,8 +171,13 @@ def recovery_times(
     idx = np.arange(len(t))
     trailing = (csum[idx + 1] - csum[start]) / (idx + 1 - start)
     ends = np.flatnonzero(missing[:-1] & ~missing[1:]) + 1  # first frame after each window
+    starts = np.flatnonzero(~missing[:-1] & missing[1:]) + 1  # first frame of each window
     out = []
     for e in ends:
-        ok = np.flatnonzero(trailing[e:] <= factor * reference)
+        bar = factor * reference
+        before = starts[starts < e]
+        if or_before and len(before):
+            bar = max(bar, float(trailing[before[-1] - 1]))
+        ok = np.flatnonzero(trailing[e:] <= bar)
         out.append(float(t[e + ok[0]] - t[e]) if len(ok) else float(t[-1] - t[e]))
     return out

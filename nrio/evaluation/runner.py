@@ -71,6 +71,7 @@ def evaluate_method(
         parts, valids, frames, seconds = [], [], 0, 0.0
         cond_parts: dict[str, list] = {c: [] for c in CONDITIONS}
         recovery: list[float] = []
+        recovery_before: list[float] = []
         base = None if out_dir is None else Path(out_dir) / "trajectories" / name / split
         trajectories[split] = {}
         batched = None
@@ -109,7 +110,9 @@ def evaluate_method(
                         cond_parts[c].append(({k: e[sel] for k, e in err.items()}, traj.valid[sel]))
                 if masks["missing"].any() and masks["normal"].any():
                     normal_rmse = float(np.sqrt(np.mean(err["xyz"][masks["normal"]] ** 2)))
-                    recovery += recovery_times(traj.t, err["xyz"], masks["missing"], normal_rmse)
+                    args = (traj.t, err["xyz"], masks["missing"], normal_rmse)
+                    recovery += recovery_times(*args)
+                    recovery_before += recovery_times(*args, or_before=True)
             if base is not None:
                 write_errors_csv(
                     base / f"{safe_name(seq.name)}.errors.csv",
@@ -127,6 +130,8 @@ def evaluate_method(
             metrics[f"{name}/{split}/cond/missing/recovery_s_max"] = max(recovery)
             metrics[f"{name}/{split}/cond/missing/recovery_s_mean"] = float(np.mean(recovery))
             metrics[f"{name}/{split}/cond/missing/windows"] = float(len(recovery))
+            # ... or back to the error before the window, if that was higher
+            metrics[f"{name}/{split}/cond/missing/recovery_or_before_s_max"] = max(recovery_before)
         metrics[f"{name}/{split}/frames_per_s"] = frames / max(seconds, 1e-12)
     return metrics, trajectories
 

@@ -18,6 +18,7 @@ from nrio.evaluation.conditions import (
     labels_dir,
     labels_for,
     read_errors_csv,
+    recovery_times,
 )
 from nrio.evaluation.metrics import frame_errors
 from nrio.evaluation.runner import evaluate_method
@@ -133,3 +134,23 @@ def test_broken_labels_warn_and_are_ignored(tmp_path):
     (root / "s1" / "labels.csv").write_text("t,inside_hull\n0,1\n")
     with pytest.warns(UserWarning, match="condition labels"):
         assert labels_for(seq, root) is None
+
+
+def test_recovery_times_after_each_missing_anchor_window():
+    """Seconds after a window ends until the trailing 1 s mean error is back within 1.5 x the
+    normal RMSE; 0 if it never left; with ``or_before`` the bar is at least the error the
+    window was entered with."""
+    t = np.arange(0, 30, 0.1)
+    missing = ((t >= 5) & (t < 10)) | ((t >= 20) & (t < 25))
+    err = np.full_like(t, 0.1)
+    err[(t >= 10) & (t < 13)] = 1.0  # the first window's error lasts 3 s after it
+    err[(t >= 17) & (t < 27)] = 0.5  # the second is entered (and left) with 0.5 m
+    rec = recovery_times(t, err, missing, reference=0.1)
+    assert rec[0] == pytest.approx(3.9, abs=0.11)  # 3 s + the 1 s trailing mean
+    assert rec[1] == pytest.approx(2.9, abs=0.11)
+    before = recovery_times(t, err, missing, reference=0.1, or_before=True)
+    assert before[0] == pytest.approx(rec[0])  # entered at the normal error
+    assert before[1] == 0.0  # never above the 0.5 m it was entered with
+    flat = recovery_times(t, np.full_like(t, 0.1), missing, reference=0.1)
+    assert flat == [0.0, 0.0]
+    assert recovery_times(t, err, np.zeros_like(missing), 0.1) == []
