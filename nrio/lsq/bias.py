@@ -123,7 +123,7 @@ class PairBias:
         if records is None:
             return None
         anchors = []
-        if isinstance(records, dict) or hasattr(records, "keys"):
+        if hasattr(records, "keys"):  # a dict, or the DictConfig of a checkpoint's config
             records, anchors = records.get("pairs"), records.get("anchors") or []
             estimator = "installation"
         out = cls(estimator)

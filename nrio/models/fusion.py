@@ -411,16 +411,18 @@ class RangingOdometry(nn.Module):
             if self.ls_rotation:
                 body.append(rotmat_to_6d(rotations_w_to_n(x["uls_R_w"], Rn)) * valid)
         body += feats
+        extra = None
+        if self.prior_residual or self.prior_gradient or self.prior_gn_step:
+            resid, u = self._prior_geometry(x, p_n, R_n, anchors_n)  # once for both uses
         if self.prior_gn_step:
             var = P if self.learned_gain else torch.full_like(p_n, self.gn_prior_sigma**2)
-            step, post_var = self._gn_step(x, p_n, R_n, anchors_n, var)
+            step, post_var = self._gn_step(x, resid, u, var)
             body += [
                 step.clamp(-1.0, 1.0) / self.residual_scale,
                 torch.log(post_var / self.residual_scale**2).clamp(-10.0, 10.0) / 5.0,
             ]
-        extra = None
         if self.prior_residual or self.prior_gradient:
-            extra = torch.cat(self._prior_features(x, p_n, R_n, anchors_n), dim=-1)
+            extra = torch.cat(self._prior_features(x, resid, u, R_n), dim=-1)
         graph = GRAPH_BUILDERS[layout or self.graph_layout](
             anchors_n / s,
             x["ranges"] / s,
@@ -528,12 +530,12 @@ class RangingOdometry(nn.Module):
         return (x["ranges"] - pred) * x["mask"], diff / pred[..., None]
 
     def _gn_step(
-        self, x: dict[str, Tensor], p_n: Tensor, R_n: Tensor, anchors_n: Tensor, var: Tensor
+        self, x: dict[str, Tensor], r: Tensor, u: Tensor, var: Tensor
     ) -> tuple[Tensor, Tensor]:
         """``prior_gn_step``: the position step [B,3] and its variance per axis [B,3], in N, of
-        one Huber-weighted Gauss-Newton update of the prior (variance ``var`` [B,3])."""
-        r, u = self._prior_geometry(x, p_n, R_n, anchors_n)
-        m = (x["mask"] & x["tag_valid"][..., None]).to(p_n.dtype)
+        one Huber-weighted Gauss-Newton update of the prior (variance ``var`` [B,3]), from its
+        residuals ``r`` and unit vectors ``u`` (`_prior_geometry`)."""
+        m = (x["mask"] & x["tag_valid"][..., None]).to(r.dtype)
         w = m * (self.gn_huber / r.abs().clamp_min(self.gn_huber)) / self.gn_range_sigma**2
         u = u.flatten(1, 2)  # [B,MA,3]
         w = w.flatten(1)[..., None]
@@ -543,11 +545,11 @@ class RangingOdometry(nn.Module):
         return (H_inv @ g[..., None])[..., 0], torch.diagonal(H_inv, dim1=-2, dim2=-1)
 
     def _prior_features(
-        self, x: dict[str, Tensor], p_n: Tensor, R_n: Tensor, anchors_n: Tensor
+        self, x: dict[str, Tensor], resid: Tensor, u: Tensor, R_n: Tensor
     ) -> list[Tensor]:
-        """Per-measurement [B,M,A,*] inputs of a Gauss-Newton step at the prior (in N)."""
+        """Per-measurement [B,M,A,*] inputs of a Gauss-Newton step at the prior (in N), from
+        its residuals and unit vectors (`_prior_geometry`)."""
         tags_b = x["tags_b"]
-        resid, u = self._prior_geometry(x, p_n, R_n, anchors_n)
         resid = resid.clamp(-1.0, 1.0)[..., None] / self.residual_scale
         feats = [resid, u] if self.prior_residual else []
         if self.prior_gradient:

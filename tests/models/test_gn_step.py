@@ -51,7 +51,7 @@ def _gn(model, prep, k, offset, sigma):
     R_n = rotations_w_to_n(prep["gt_R_w"][k : k + 1], Rn)
     anchors_n = points_w_to_n(x["anchors_w"], c[:, None], Rn[:, None])
     var = torch.full_like(p_n, sigma**2)
-    step, post = model._gn_step(x, p_n, R_n, anchors_n, var)
+    step, post = model._gn_step(x, *model._prior_geometry(x, p_n, R_n, anchors_n), var)
     truth_n = points_w_to_n(prep["gt_p_w"][k : k + 1], c, Rn)
     return step, post, truth_n - p_n, var, x
 
@@ -73,7 +73,7 @@ def test_without_ranges_the_step_is_zero_and_the_variance_the_prior(exact):
     x = dict(x, mask=torch.zeros_like(x["mask"]))
     p_n = torch.zeros(1, 3, dtype=torch.float64)
     R_n = torch.eye(3, dtype=torch.float64)[None]
-    step, post = model._gn_step(x, p_n, R_n, x["anchors_w"], var)
+    step, post = model._gn_step(x, *model._prior_geometry(x, p_n, R_n, x["anchors_w"]), var)
     assert (step == 0).all()
     torch.testing.assert_close(post, var)
 

@@ -164,7 +164,8 @@ def test_prior_gradient_rows_are_residual_times_the_range_jacobian():
     p_n = torch.randn(2, 3, dtype=torch.float64)
     R_n = roma.random_rotmat(2, dtype=torch.float64)
     anchors_n = x["anchors_w"]  # N = W here (n_center 0, n_rot I)
-    resid, u, ru, rj = model._prior_features(x, p_n, R_n, anchors_n)
+    geometry = model._prior_geometry(x, p_n, R_n, anchors_n)
+    resid, u, ru, rj = model._prior_features(x, *geometry, R_n)
     assert resid.shape == (2, 3, 4, 1) and u.shape == ru.shape == rj.shape == (2, 3, 4, 3)
 
     def ranges(p, R):
