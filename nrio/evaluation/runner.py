@@ -72,6 +72,7 @@ def evaluate_method(
         cond_parts: dict[str, list] = {c: [] for c in CONDITIONS}
         recovery: list[float] = []
         recovery_before: list[float] = []
+        recovery_xy: list[float] = []
         base = None if out_dir is None else Path(out_dir) / "trajectories" / name / split
         trajectories[split] = {}
         batched = None
@@ -113,6 +114,8 @@ def evaluate_method(
                     args = (traj.t, err["xyz"], masks["missing"], normal_rmse)
                     recovery += recovery_times(*args)
                     recovery_before += recovery_times(*args, or_before=True)
+                    normal_xy = float(np.sqrt(np.mean(err["xy"][masks["normal"]] ** 2)))
+                    recovery_xy += recovery_times(traj.t, err["xy"], masks["missing"], normal_xy)
             if base is not None:
                 write_errors_csv(
                     base / f"{safe_name(seq.name)}.errors.csv",
@@ -132,6 +135,9 @@ def evaluate_method(
             metrics[f"{name}/{split}/cond/missing/windows"] = float(len(recovery))
             # ... or back to the error before the window, if that was higher
             metrics[f"{name}/{split}/cond/missing/recovery_or_before_s_max"] = max(recovery_before)
+            # ... or of the horizontal error against the normal xy RMSE (the tunnel's height is
+            # not observable from a frame's ranges: docs/simulator.md)
+            metrics[f"{name}/{split}/cond/missing/recovery_xy_s_max"] = max(recovery_xy)
         metrics[f"{name}/{split}/frames_per_s"] = frames / max(seconds, 1e-12)
     return metrics, trajectories
 
