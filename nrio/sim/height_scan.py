@@ -21,7 +21,6 @@ IMU could reach with no NLOS, no multipath and the anchors known.
 
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -32,6 +31,7 @@ from nrio.geometry.poses import tag_positions_w
 from nrio.lsq.bias import PairBias
 from nrio.sim.generate import Simulator, ensure_dataset, load_scene_config
 from nrio.sim.labels import read_range_labels, read_splits
+from nrio.sim.report import sim_config
 
 OFFSETS = np.round(np.arange(-1.6, 1.6001, 0.05), 6)  # m, heights scanned around the truth
 BANDS = ((0.0, 0.2), (0.2, 0.4), (0.4, 0.7), (0.7, np.inf))  # m from the anchors' plane
@@ -137,13 +137,7 @@ def height_report(
 
 
 def main(argv: list[str] | None = None) -> list[dict]:
-    from hydra import compose, initialize_config_dir
-
-    from nrio.config import config_dir
-
-    argv = sys.argv[1:] if argv is None else argv
-    with initialize_config_dir(config_dir=config_dir(), version_base="1.3"):
-        cfg = compose(config_name="sim", overrides=argv)
+    cfg = sim_config(argv)
     rows = height_report(
         cfg.scene, seed=int(cfg.seed), root=cfg.get("root"), split=str(cfg.get("split", "test"))
     )

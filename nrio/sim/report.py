@@ -172,14 +172,19 @@ def format_rows(rows: list[dict]) -> str:
     return pd.DataFrame(rows).to_string(index=False, float_format=lambda x: f"{x:.3f}")
 
 
-def main(argv: list[str] | None = None) -> list[dict]:
+def sim_config(argv: list[str] | None = None):
+    """conf/sim.yaml composed with the Hydra overrides ``argv`` (default: the command line)."""
     from hydra import compose, initialize_config_dir
 
     from nrio.config import config_dir
 
     argv = sys.argv[1:] if argv is None else argv
     with initialize_config_dir(config_dir=config_dir(), version_base="1.3"):
-        cfg = compose(config_name="sim", overrides=argv)
+        return compose(config_name="sim", overrides=argv)
+
+
+def main(argv: list[str] | None = None) -> list[dict]:
+    cfg = sim_config(argv)
     rows = uls_report(
         cfg.scene, seed=int(cfg.seed), root=cfg.get("root"), split=str(cfg.get("split", "test"))
     )

@@ -86,7 +86,6 @@ def test_condition_metrics_pool_the_frames_of_each_condition(labelled, tmp_path)
     assert df["valid"].dtype == bool
 
 
-
 def test_recovery_metrics_of_the_xyz_and_the_horizontal_error(labelled, tmp_path):
     root, seq = labelled
     metrics, trajs = evaluate_method(ULS(), {"test": [seq]}, out_dir=tmp_path, data_root=root)
@@ -97,6 +96,7 @@ def test_recovery_metrics_of_the_xyz_and_the_horizontal_error(labelled, tmp_path
         expected = recovery_times(t, e, missing, _rmse(e[~missing]))
         assert metrics[f"uls/test/cond/missing/{key}"] == pytest.approx(max(expected))
     assert metrics["uls/test/cond/missing/windows"] == len(expected)
+
 
 def test_sliced_sequence_uses_the_labels_of_its_steps(labelled, tmp_path):
     root, seq = labelled

@@ -2,6 +2,7 @@
 mirror through their plane where they do not."""
 
 import numpy as np
+import pytest
 
 from nrio.data.synthetic import make_sequence
 from nrio.sim.height_scan import OFFSETS, height_scan
@@ -41,3 +42,20 @@ def test_frames_with_too_few_ranges_are_nan():
     best = _scan(seq, min_ranges=4)
     assert np.isnan(best[:5]).all() and np.isfinite(best[5:]).all()
     assert set(np.round(best[5:], 6)) <= set(OFFSETS)
+
+
+@pytest.mark.filterwarnings("ignore:sequence 'test_000'.*no fitted bias")  # one short train flight
+def test_height_report_on_a_tiny_tunnel(tiny, tmp_path):
+    from nrio.sim.height_scan import height_report
+
+    rows = height_report(tiny("tunnel", duration=14.0), root=tmp_path)
+    cases = {r["case"] for r in rows}
+    assert len(cases) == 4 and "... no NLOS or multipath" in cases
+    for r in rows:
+        assert r["frames"] > 0 and 0 <= r["near_truth"] <= 1 and 0 <= r["near_mirror"] <= 1
+        assert np.isfinite(r["rms"])
+    # every case scans the same frames, band by band (fewer where ranges were dropped)
+    by = {}
+    for r in rows:
+        by.setdefault(r["|z - plane|"], []).append(r["frames"])
+    assert all(f[0] == f[1] == f[2] >= f[3] for f in by.values())
