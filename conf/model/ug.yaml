@@ -21,5 +21,8 @@ graph_layout: auto     # dense | sparse | auto | padded: how step graphs reach t
 # true: the start's height is fused with the train flights' heights (mean, std; fitted by
 # nrio-train, carried in the checkpoint; fusion.py); a ULS height far out is metres off
 start_height_prior: false
+# IR variants, seconds (0: off): each step pulls the height toward the train flights' mean by
+# step_dt / tau, a complementary filter with the IMU (fusion.py; docs/simulator.md on the tunnel)
+height_prior_tau: 0.0
 rotation_correction: graph  # graph | none | ranging (IR variants: the IR's gyro alone, or with a yaw
                             # step from the tags' lever arms; fusion.py)

@@ -140,7 +140,7 @@ def run(cfg: DictConfig, run_dir: Path) -> dict[str, float]:
     module.config["range_bias"] = dm.range_bias.to_records() if dm.range_bias else None
     for anchor, offset in sorted(dm.range_bias.anchor_offset.items() if dm.range_bias else []):
         log.info("range_bias: anchor %s moved by %s m from its survey", anchor, offset.round(4))
-    if module.model.start_height_prior:  # the train flights' heights, carried in the state dict
+    if module.model.uses_height_prior:  # the train flights' heights, carried in the state dict
         try:
             mean, std = height_prior(dm.sequences["train"])
         except ValueError as e:

@@ -131,6 +131,13 @@ class RangingOdometry(nn.Module):
         and the prior's, and with ``learned`` P's z starts at the fused variance. Far outside
         the anchors' hull a ULS height is metres off, further than the flights' heights
         spread; the bound of `nrio.sim.report` starts from the same prior.
+    height_prior_tau: seconds; 0 (default): off. IR variants: each step pulls the estimate's
+        height toward the train flights' mean height (the prior of ``start_height_prior``,
+        `set_start_height`) by the fraction step_dt / ``height_prior_tau``, a complementary
+        filter: the IMU's vertical motion on shorter time scales, the flights' mean on longer
+        ones. The pull is part of the step's correction, so the velocity and bias states see
+        it. Where a frame's ranges do not fix the height (the tunnel's anchors at one height:
+        docs/simulator.md) nothing else bounds the vertical channel of the IMU's integration.
     heading_gain: fraction of the per-frame yaw step applied per step (``ranging``).
     heading_huber: metres; range residuals beyond it are down-weighted (NLOS, multipath).
     max_heading_step: bound (rad) on one step's ``ranging`` turn (and ``tilt_gain``'s).
@@ -178,6 +185,7 @@ class RangingOdometry(nn.Module):
         process_noise: float = 0.1,
         start_pos_sigma: float = 1.0,
         start_height_prior: bool = False,
+        height_prior_tau: float = 0.0,
     ):
         super().__init__()
         self.name = name
@@ -216,7 +224,15 @@ class RangingOdometry(nn.Module):
             )
         self.start_pos_sigma = float(start_pos_sigma)
         self.start_height_prior = bool(start_height_prior)
-        if self.start_height_prior:  # (mean, std) of the train flights' heights, in W (m)
+        if not height_prior_tau >= 0:
+            raise ValueError(f"height_prior_tau must be >= 0 (0: off), not {height_prior_tau!r}")
+        if height_prior_tau and inertial is None:
+            raise ValueError(
+                f"model {name}: height_prior_tau needs an IMU variant (ir_ug, ir_ulsg): the "
+                "height between the prior's pulls is the IMU's"
+            )
+        self.height_prior_tau = float(height_prior_tau)
+        if self.uses_height_prior:  # (mean, std) of the train flights' heights, in W (m)
             self.register_buffer("start_height", torch.full((2,), float("nan")))
         body_dim = POSE_DIM + (5 if use_ls else 0) + (6 if self.ls_rotation else 0) + feat_dim
         body_dim += 3 * int(self.learned_gain) + 6 * int(self.prior_gn_step)
@@ -254,10 +270,19 @@ class RangingOdometry(nn.Module):
     def uses_imu(self) -> bool:
         return self.inertial is not None
 
+    @property
+    def uses_height_prior(self) -> bool:
+        """Whether the model reads the train flights' heights (`set_start_height`)."""
+        return self.start_height_prior or self.height_prior_tau > 0
+
     def set_start_height(self, mean: float, std: float) -> None:
-        """The height prior of ``start_height_prior`` (m, in W): the train flights' heights."""
-        if not self.start_height_prior:
-            raise ValueError(f"model {self.name}: set_start_height needs start_height_prior=true")
+        """The height prior of ``start_height_prior`` and ``height_prior_tau`` (m, in W): the
+        train flights' heights."""
+        if not self.uses_height_prior:
+            raise ValueError(
+                f"model {self.name}: set_start_height needs start_height_prior=true or "
+                "height_prior_tau > 0"
+            )
         if not (math.isfinite(mean) and math.isfinite(std) and std > 0):
             raise ValueError(
                 f"start height prior: mean {mean!r} and std {std!r} must be finite, the std > 0"
@@ -321,6 +346,8 @@ class RangingOdometry(nn.Module):
         if pos_sigma is None:
             pos_sigma = torch.full_like(p_w[:, 0], self.start_pos_sigma)
         pos_var = (pos_sigma.to(p_w.dtype) ** 2)[:, None].expand_as(p_w).clone()
+        if self.uses_height_prior:
+            self._height_prior()  # set, or a clear error before any step
         if self.start_height_prior:
             p_w, pos_var = self._with_height_prior(p_w, pos_var)
         state = {"p": p_w, "R": R_w}
@@ -334,14 +361,19 @@ class RangingOdometry(nn.Module):
             state["P"] = pos_var
         return state
 
-    def _with_height_prior(self, p_w: Tensor, pos_var: Tensor) -> tuple[Tensor, Tensor]:
-        """The start position and its variance [B,3], z fused with the height prior."""
+    def _height_prior(self) -> tuple[float, float]:
+        """(mean, std) of the train flights' heights; a ValueError if they were never set."""
         mean, std = (float(v) for v in self.start_height)
         if not (math.isfinite(mean) and math.isfinite(std)):
             raise ValueError(
-                f"model {self.name}: start_height_prior is on but no height prior was set "
+                f"model {self.name}: a height prior is used but no height prior was set "
                 "(set_start_height: nrio-train fits it on the train flights)"
             )
+        return mean, std
+
+    def _with_height_prior(self, p_w: Tensor, pos_var: Tensor) -> tuple[Tensor, Tensor]:
+        """The start position and its variance [B,3], z fused with the height prior."""
+        mean, std = self._height_prior()
         w_start, w_prior = 1.0 / pos_var[:, 2], 1.0 / std**2
         z = (p_w[:, 2] * w_start + mean * w_prior) / (w_start + w_prior)
         p_w = torch.cat([p_w[:, :2], z[:, None]], -1)
@@ -446,6 +478,10 @@ class RangingOdometry(nn.Module):
         R_new_n = R_n @ dR
         p_new_w = points_n_to_w(p_new_n, c, Rn)
         R_new_w = Rn @ R_new_n
+        if self.height_prior_tau > 0:  # toward the flights' mean height (complementary filter)
+            pull = (x["step_dt"].clamp_min(0) / self.height_prior_tau).clamp(max=1.0)
+            z = p_new_w[:, 2] + pull * (self.start_height[0] - p_new_w[:, 2])
+            p_new_w = torch.cat([p_new_w[:, :2], z[:, None]], dim=-1)
         # Planar sequences: the body stays level at its known height.
         planar = x["planar"][:, None]
         p_new_w = torch.where(
