@@ -144,7 +144,8 @@ def run(cfg: DictConfig, run_dir: Path) -> dict[str, float]:
         try:
             mean, std = height_prior(dm.sequences["train"])
         except ValueError as e:
-            raise ConfigError("model.start_height_prior", str(e)) from None
+            key = "start_height_prior" if module.model.start_height_prior else "height_prior_tau"
+            raise ConfigError(f"model.{key}", str(e)) from None
         module.model.set_start_height(mean, std)
         log.info("start height prior from the train flights: %.3f +- %.3f m", mean, std)
     ckpt_path = cfg.ckpt_path

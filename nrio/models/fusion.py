@@ -346,10 +346,10 @@ class RangingOdometry(nn.Module):
         if pos_sigma is None:
             pos_sigma = torch.full_like(p_w[:, 0], self.start_pos_sigma)
         pos_var = (pos_sigma.to(p_w.dtype) ** 2)[:, None].expand_as(p_w).clone()
-        if self.uses_height_prior:
-            self._height_prior()  # set, or a clear error before any step
         if self.start_height_prior:
             p_w, pos_var = self._with_height_prior(p_w, pos_var)
+        elif self.uses_height_prior:
+            self._height_prior()  # set, or a clear error before any step
         state = {"p": p_w, "R": R_w}
         if self.uses_imu:
             state["v"] = torch.zeros_like(p_w) if v_w is None else v_w

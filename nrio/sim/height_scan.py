@@ -104,9 +104,10 @@ def height_report(
         heights.append(poses[:, 2] - plane)
         unbiased = np.where(seq.mask, seq.ranges - sim.pair_bias[None], 0.0)
         flags = _flags(seq, root)
+        calibrated = bias.correct(seq)
         cases = {
-            "surveyed, mean-calib": (bias.correct(seq), seq.mask, seq.anchors_w),
-            "true anchors, mean-calib": (bias.correct(seq), seq.mask, true_anchors),
+            "surveyed, mean-calib": (calibrated, seq.mask, seq.anchors_w),
+            "true anchors, mean-calib": (calibrated, seq.mask, true_anchors),
             "true anchors and pair biases": (unbiased, seq.mask, true_anchors),
             "... no NLOS or multipath": (unbiased, seq.mask & ~flags, true_anchors),
         }
