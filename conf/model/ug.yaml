@@ -24,5 +24,7 @@ start_height_prior: false
 # IR variants, seconds (0: off): each step pulls the height toward the train flights' mean by
 # step_dt / tau, a complementary filter with the IMU (fusion.py; docs/simulator.md on the tunnel)
 height_prior_tau: 0.0
+# in stds of the train flights' heights (0: none): the pull acts only beyond mean ± band·std
+height_prior_band: 0.0
 rotation_correction: graph  # graph | none | ranging (IR variants: the IR's gyro alone, or with a yaw
                             # step from the tags' lever arms; fusion.py)

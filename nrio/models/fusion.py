@@ -138,6 +138,10 @@ class RangingOdometry(nn.Module):
         ones. The pull is part of the step's correction, so the velocity and bias states see
         it. Where a frame's ranges do not fix the height (the tunnel's anchors at one height:
         docs/simulator.md) nothing else bounds the vertical channel of the IMU's integration.
+    height_prior_band: in stds of the train flights' heights; 0 (default): the pull acts on
+        the whole offset from their mean. Else only on the part beyond the band: within
+        mean ± band·std the height is the IMU's and the graph's alone, the pull a soft wall
+        at the heights the flights never reach (a tunnel's floor and ceiling).
     heading_gain: fraction of the per-frame yaw step applied per step (``ranging``).
     heading_huber: metres; range residuals beyond it are down-weighted (NLOS, multipath).
     max_heading_step: bound (rad) on one step's ``ranging`` turn (and ``tilt_gain``'s).
@@ -186,6 +190,7 @@ class RangingOdometry(nn.Module):
         start_pos_sigma: float = 1.0,
         start_height_prior: bool = False,
         height_prior_tau: float = 0.0,
+        height_prior_band: float = 0.0,
     ):
         super().__init__()
         self.name = name
@@ -232,6 +237,16 @@ class RangingOdometry(nn.Module):
                 "height between the prior's pulls is the IMU's"
             )
         self.height_prior_tau = float(height_prior_tau)
+        if not height_prior_band >= 0:
+            raise ValueError(
+                f"height_prior_band must be >= 0 (0: no band), not {height_prior_band!r}"
+            )
+        if height_prior_band and not height_prior_tau:
+            raise ValueError(
+                f"model {name}: height_prior_band={height_prior_band!r} needs "
+                "height_prior_tau > 0 (the band is where that pull does not act)"
+            )
+        self.height_prior_band = float(height_prior_band)
         if self.uses_height_prior:  # (mean, std) of the train flights' heights, in W (m)
             self.register_buffer("start_height", torch.full((2,), float("nan")))
         body_dim = POSE_DIM + (5 if use_ls else 0) + (6 if self.ls_rotation else 0) + feat_dim
@@ -480,7 +495,11 @@ class RangingOdometry(nn.Module):
         R_new_w = Rn @ R_new_n
         if self.height_prior_tau > 0:  # toward the flights' mean height (complementary filter)
             pull = (x["step_dt"].clamp_min(0) / self.height_prior_tau).clamp(max=1.0)
-            z = p_new_w[:, 2] + pull * (self.start_height[0] - p_new_w[:, 2])
+            off = self.start_height[0] - p_new_w[:, 2]
+            if self.height_prior_band > 0:  # only the part of the offset beyond the band
+                band = self.height_prior_band * self.start_height[1]
+                off = torch.sign(off) * (off.abs() - band).clamp_min(0.0)
+            z = p_new_w[:, 2] + pull * off
             p_new_w = torch.cat([p_new_w[:, :2], z[:, None]], dim=-1)
         # Planar sequences: the body stays level at its known height.
         planar = x["planar"][:, None]

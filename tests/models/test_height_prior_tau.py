@@ -52,3 +52,27 @@ def test_it_needs_a_prior_an_imu_and_a_valid_tau(prep):  # noqa: F811
         RangingOdometry(net, name="ug", height_prior_tau=4.0)
     with pytest.raises(ValueError, match="set_start_height needs"):
         _model(correction_gain="full").set_start_height(2.0, 0.5)
+
+
+def test_with_a_band_the_pull_acts_only_beyond_it(prep):  # noqa: F811
+    plain = _model(correction_gain="full")
+    state = _start(plain, prep, 5, sigma=0.1)
+    x = _step_input(prep, 6)
+    z0 = plain.step(state, x)[1]["p_w"][0, 2].detach()
+    g = prep["step_dt"][6] / 4.0
+    for mean in (float(z0) + 0.3, float(z0) - 3.0, float(z0) + 3.0):
+        banded = _model(correction_gain="full", height_prior_tau=4.0, height_prior_band=2.0)
+        banded.load_state_dict(plain.state_dict(), strict=False)
+        banded.set_start_height(mean, 0.5)  # the band: mean ± 1.0 m
+        z1 = banded.step(state, x)[1]["p_w"][0, 2]
+        off = mean - z0
+        beyond = torch.sign(off) * (off.abs() - 1.0).clamp_min(0.0)
+        torch.testing.assert_close(z1, z0 + g * beyond)
+        assert (z1 == z0) == (abs(float(off)) <= 1.0)  # inside the band: untouched
+
+
+def test_a_band_needs_a_tau_and_is_not_negative():
+    with pytest.raises(ValueError, match="needs height_prior_tau > 0"):
+        _model(correction_gain="full", height_prior_band=2.0)
+    with pytest.raises(ValueError, match="height_prior_band must be >= 0"):
+        _model(correction_gain="full", height_prior_tau=4.0, height_prior_band=-1.0)
