@@ -22,5 +22,10 @@ lr_monitor:
 progress:
   _target_: lightning.pytorch.callbacks.TQDMProgressBar   # behaves in log files (Rich does not)
   refresh_rate: 10
+divergence:              # stops a run whose val error stays > factor x its best (nrio/training/callbacks.py)
+  _target_: nrio.training.callbacks.DivergenceStop
+  monitor: ${callbacks.checkpoint.monitor}
+  factor: 10.0
+  patience: 3
 summary:
   _target_: nrio.training.callbacks.EpochSummary

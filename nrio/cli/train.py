@@ -25,6 +25,7 @@ from nrio.data.errors import DataFormatError
 from nrio.evaluation.report import print_table
 from nrio.evaluation.runner import evaluate_method, write_json
 from nrio.training.augment import AUGMENTATIONS
+from nrio.training.callbacks import DivergenceStop
 from nrio.training.checkpoint_io import (
     AtomicCheckpointIO,
     CorruptCheckpointError,
@@ -183,6 +184,9 @@ def run(cfg: DictConfig, run_dir: Path) -> dict[str, float]:
         data_root=cfg.data.get("root"),
     )
     metrics[f"{name}/train/wall_s"] = time.perf_counter() - t_start
+    for cb in trainer.callbacks:  # a diverged run says so next to its figures
+        if isinstance(cb, DivergenceStop) and cb.stopped_epoch is not None:
+            metrics[f"{name}/train/diverged_epoch"] = float(cb.stopped_epoch)
     write_json(run_dir / "metrics.json", metrics)  # the model's figures are safe from here on
     methods, failed = [name], []
     for key, bcfg in (cfg.get("baselines") or {}).items():

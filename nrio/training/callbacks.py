@@ -1,8 +1,10 @@
-"""Small Lightning callbacks: a one-line summary per epoch in the run's log."""
+"""Small Lightning callbacks: a one-line summary per epoch in the run's log, and a stop for a
+run whose validation error has diverged."""
 
 from __future__ import annotations
 
 import logging
+import math
 import time
 
 import lightning as L
@@ -18,7 +20,7 @@ class EpochSummary(L.Callback):
         self.keys = keys
         self._t0 = time.perf_counter()
 
-    def on_validation_epoch_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+    def on_validation_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
         if trainer.sanity_checking:
             return
         m = trainer.callback_metrics
@@ -30,3 +32,65 @@ class EpochSummary(L.Callback):
             time.perf_counter() - self._t0,
             vals,
         )
+
+
+class DivergenceStop(L.Callback):
+    """Stops training once the monitored validation metric has been non-finite or above
+    ``factor`` × its best value so far for ``patience`` validations in a row.
+
+    An unrolled window can run away (the state's velocity and bias feeding back through the
+    steps): a tunnel IR-ULSG run of session 17 (docs/results/decision_rules_session17.md) went
+    from 0.61 m val xyz error at epoch 2 to 5.7 m at epoch 6, 80.6 m at epoch 7 and 45 m at the
+    end, 18 epochs of 2 cores spent on nothing; with the defaults (10 ×, 3 validations) it
+    stops after epoch 9. The best checkpoint is kept either way (nrio-train evaluates it);
+    this only stops the waste, and says so in the log and in ``metrics.json``
+    (``<model>/train/diverged_epoch``, the 1-based epoch it stopped after). The five healthy
+    runs beside it rose to at most 1.7 × (xyz) and 4.6 × (xy) their best so far.
+    """
+
+    def __init__(self, monitor: str = "val/ape_xy_rmse", factor: float = 10.0, patience: int = 3):
+        if not (isinstance(factor, (int, float)) and factor >= 1.0):
+            raise ValueError(f"DivergenceStop: factor must be a number >= 1, not {factor!r}")
+        if isinstance(patience, bool) or not isinstance(patience, int) or patience < 1:
+            raise ValueError(f"DivergenceStop: patience must be an integer >= 1, not {patience!r}")
+        self.monitor, self.factor, self.patience = monitor, float(factor), patience
+        self.best = math.inf
+        self.count = 0
+        self.stopped_epoch: int | None = None
+
+    def _diverged(self, value: float) -> bool:
+        """Updates the best value and the run of bad validations; whether to stop."""
+        if math.isfinite(value) and value <= self.factor * self.best:
+            self.best = min(self.best, value)
+            self.count = 0
+        else:
+            self.count += 1
+        return self.count >= self.patience
+
+    def on_validation_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        if trainer.sanity_checking or self.monitor not in trainer.callback_metrics:
+            return
+        value = float(trainer.callback_metrics[self.monitor])
+        stop = trainer.strategy.reduce_boolean_decision(self._diverged(value), all=False)
+        if stop and not trainer.should_stop:
+            trainer.should_stop = True
+            self.stopped_epoch = trainer.current_epoch + 1
+            log.warning(
+                "training diverged: %s = %.4g after epoch %d, above %g x its best (%.4g) or "
+                "not finite for %d validations in a row; stopping (the best checkpoint is kept "
+                "and evaluated)",
+                self.monitor,
+                value,
+                self.stopped_epoch,
+                self.factor,
+                self.best,
+                self.patience,
+            )
+
+    def state_dict(self) -> dict:
+        return {"best": self.best, "count": self.count, "stopped_epoch": self.stopped_epoch}
+
+    def load_state_dict(self, state_dict: dict) -> None:
+        self.best = state_dict["best"]
+        self.count = state_dict["count"]
+        self.stopped_epoch = state_dict["stopped_epoch"]
