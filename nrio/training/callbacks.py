@@ -13,16 +13,16 @@ log = logging.getLogger("nrio.train")
 
 
 class EpochSummary(L.Callback):
-    """Logs ``epoch N/M (s): train/loss=… val/ape_xy_rmse=…`` after every validation, so that
-    batch logs without a live progress bar still show how training goes."""
+    """Logs ``epoch N/M (s): train/loss=… val/ape_xy_rmse=…`` at the end of every training
+    epoch, so that batch logs without a live progress bar still show how training goes. The
+    epoch's validation runs before its training metrics are reduced, so only this hook sees
+    both of the epoch's own (until session 17 the line showed the previous epoch's)."""
 
     def __init__(self, keys: tuple[str, ...] = ("train/loss_epoch", "val/loss", "val/ape_xy_rmse")):
         self.keys = keys
         self._t0 = time.perf_counter()
 
-    def on_validation_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
-        if trainer.sanity_checking:
-            return
+    def on_train_epoch_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
         m = trainer.callback_metrics
         vals = " ".join(f"{k}={float(m[k]):.4f}" for k in self.keys if k in m)
         log.info(

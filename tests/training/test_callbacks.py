@@ -1,5 +1,8 @@
-"""DivergenceStop: a run whose validation error stays far above its best stops, says so in the
-log and in metrics.json, and keeps its best checkpoint; a run that only wobbles does not stop."""
+"""The training callbacks.
+
+DivergenceStop: a run whose validation error stays far above its best stops, says so in the
+log and in metrics.json, and keeps its best checkpoint; a run that only wobbles does not stop.
+EpochSummary: each line shows its own epoch's figures."""
 
 from __future__ import annotations
 
@@ -111,7 +114,7 @@ def test_nrio_train_stops_says_so_and_evaluates_the_best_checkpoint(tmp_path, mo
 
 
 def test_the_epoch_summary_shows_that_epochs_own_validation(tmp_path, caplog):
-    # it ran before the epoch's metrics were logged, and showed the previous one's (until s17)
+    # it ran before the epoch's metrics were reduced, and showed the previous one's (until s17)
     root = tmp_path / "tiny"
     write_tiny_dataset(root)
     with initialize_config_dir(config_dir=str(config_dir()), version_base="1.3"):
@@ -119,6 +122,7 @@ def test_the_epoch_summary_shows_that_epochs_own_validation(tmp_path, caplog):
     with caplog.at_level(logging.INFO, logger="nrio.train"):
         run(cfg, tmp_path / "run")
     line = next(r.getMessage() for r in caplog.records if r.getMessage().startswith("epoch 1/1"))
+    assert "train/loss_epoch=" in line  # the first epoch's own training loss
     shown = float(line.split("val/ape_xy_rmse=")[1].split()[0])
     ckpt = torch.load(tmp_path / "run" / "checkpoints" / "best.ckpt", weights_only=False)
     (state,) = [
