@@ -12,13 +12,12 @@ from types import SimpleNamespace
 
 import pytest
 import torch
-from hydra import compose, initialize_config_dir
 from hydra.utils import instantiate
 
 from nrio.cli.train import run
-from nrio.config import config_dir
-from nrio.data.synthetic import tiny_dataset_overrides, write_tiny_dataset
+from nrio.data.synthetic import write_tiny_dataset
 from nrio.training.callbacks import DivergenceStop
+from tests.training.test_train_cli import _compose, _tiny
 
 
 def _trainer(value, epoch=0):
@@ -83,8 +82,7 @@ def test_bad_settings_are_named(kw, match):
 
 
 def test_the_default_callbacks_watch_the_checkpoints_metric(tmp_path):
-    with initialize_config_dir(config_dir=str(config_dir()), version_base="1.3"):
-        cfg = compose("train", overrides=["experiment=tunnel"])
+    cfg = _compose(["experiment=tunnel"])
     cb = instantiate(cfg.callbacks.divergence)
     assert isinstance(cb, DivergenceStop)
     assert cb.monitor == cfg.callbacks.checkpoint.monitor == "val/ape_xyz_rmse"
@@ -94,17 +92,9 @@ def test_nrio_train_stops_says_so_and_evaluates_the_best_checkpoint(tmp_path, mo
     root = tmp_path / "tiny"
     write_tiny_dataset(root)
     monkeypatch.setattr(DivergenceStop, "_diverged", lambda self, value: True)
-    with initialize_config_dir(config_dir=str(config_dir()), version_base="1.3"):
-        cfg = compose(
-            "train",
-            overrides=[
-                *tiny_dataset_overrides(root),
-                "debug=smoke",
-                "model=ug",
-                "trainer.max_epochs=3",
-                "callbacks.divergence.patience=1",
-            ],
-        )
+    cfg = _compose(
+        _tiny(root, "model=ug", "trainer.max_epochs=3", "callbacks.divergence.patience=1")
+    )
     with caplog.at_level(logging.WARNING, logger="nrio.train"):
         metrics = run(cfg, tmp_path / "run")
     assert metrics["ug/train/diverged_epoch"] == 1.0
@@ -117,8 +107,7 @@ def test_the_epoch_summary_shows_that_epochs_own_validation(tmp_path, caplog):
     # it ran before the epoch's metrics were reduced, and showed the previous one's (until s17)
     root = tmp_path / "tiny"
     write_tiny_dataset(root)
-    with initialize_config_dir(config_dir=str(config_dir()), version_base="1.3"):
-        cfg = compose("train", overrides=[*tiny_dataset_overrides(root), "debug=smoke"])
+    cfg = _compose(_tiny(root))
     with caplog.at_level(logging.INFO, logger="nrio.train"):
         run(cfg, tmp_path / "run")
     line = next(r.getMessage() for r in caplog.records if r.getMessage().startswith("epoch 1/1"))
