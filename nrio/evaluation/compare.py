@@ -182,6 +182,9 @@ def read_run(path: str | Path, split: str = "test") -> Run:
     if status == "ok" and model is not None:
         if not any(k.startswith(f"{model}/{split}/") for k in metrics):
             status, reason = "missing", f"metrics.json has no {model}/{split}/... figures"
+        elif f"{model}/train/diverged_epoch" in metrics:  # figures of its best checkpoint
+            epoch = int(metrics[f"{model}/train/diverged_epoch"])
+            reason = f"diverged in training, stopped after epoch {epoch} (callbacks.divergence)"
     return Run(path, str(scene), model, seed, extras, metrics, status, reason)
 
 
@@ -258,6 +261,9 @@ def aggregate(runs: list[Run], split: str, metrics: list[str]) -> tuple[list[Row
                         row.values.setdefault(k, []).append(v)
             bad = len(group) - len(ok)
             row.status = "ok" if not bad else f"{len(ok)}/{len(group)} ok"
+            diverged = sum(r.reason.startswith("diverged") for r in ok)
+            if diverged:  # their figures are in the mean: say so beside it
+                row.status += f", {diverged} diverged"
             rows.append(row)
             for r in group:
                 if r.status != "ok":

@@ -148,6 +148,22 @@ def test_compare_numbers_failed_rows_and_plots(multirun, tmp_path):
         assert p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
+def test_a_run_that_diverged_in_training_is_marked_in_its_row_and_in_the_runs(multirun, tmp_path):
+    run_dir = multirun / "experiment=tunnel,model=ug,seed=1"
+    metrics = json.loads((run_dir / "metrics.json").read_text())
+    metrics["ug/train/diverged_epoch"] = 9.0
+    (run_dir / "metrics.json").write_text(json.dumps(metrics))
+    run = read_run(run_dir)
+    assert run.status == "ok" and run.reason.startswith("diverged in training")
+    compare([multirun], tmp_path / "out")
+    wide = pd.read_csv(tmp_path / "out" / "compare.csv")
+    ug = wide[wide["method"] == "ug"].iloc[0]
+    assert ug["status"] == "2/3 ok, 1 diverged"
+    assert ug["test/ape_xy_rmse/n"] == 2  # its figures still count
+    md = (tmp_path / "out" / "compare.md").read_text()
+    assert "| ok: diverged in training, stopped after epoch 9 (callbacks.divergence) |" in md
+
+
 def test_cli_writes_into_the_multirun_dir(multirun, capsys):
     assert main([str(multirun), "--no-plots", "--metrics", "ape_xy_rmse"]) == 0
     assert (multirun / "compare.md").is_file() and (multirun / "compare.csv").is_file()
