@@ -72,6 +72,12 @@ class Run:
         return f"{name} {' '.join(extras)}" if extras else name
 
     @property
+    def diverged_epoch(self) -> int | None:
+        """The epoch after which ``callbacks.divergence`` stopped the run (None: it did not)."""
+        v = (self.metrics or {}).get(f"{self.model}/train/diverged_epoch")
+        return None if v is None else int(v)
+
+    @property
     def methods(self) -> list[str]:
         """Method names with figures in metrics.json."""
         return sorted({k.split("/", 1)[0] for k in self.metrics or {}})
@@ -182,10 +188,12 @@ def read_run(path: str | Path, split: str = "test") -> Run:
     if status == "ok" and model is not None:
         if not any(k.startswith(f"{model}/{split}/") for k in metrics):
             status, reason = "missing", f"metrics.json has no {model}/{split}/... figures"
-        elif f"{model}/train/diverged_epoch" in metrics:  # figures of its best checkpoint
-            epoch = int(metrics[f"{model}/train/diverged_epoch"])
-            reason = f"diverged in training, stopped after epoch {epoch} (callbacks.divergence)"
-    return Run(path, str(scene), model, seed, extras, metrics, status, reason)
+    run = Run(path, str(scene), model, seed, extras, metrics, status, reason)
+    if status == "ok" and run.diverged_epoch is not None:  # figures of its best checkpoint
+        run.reason = (
+            f"diverged in training, stopped after epoch {run.diverged_epoch} (callbacks.divergence)"
+        )
+    return run
 
 
 def drop_common_overrides(runs: list[Run]) -> list[str]:
@@ -261,7 +269,7 @@ def aggregate(runs: list[Run], split: str, metrics: list[str]) -> tuple[list[Row
                         row.values.setdefault(k, []).append(v)
             bad = len(group) - len(ok)
             row.status = "ok" if not bad else f"{len(ok)}/{len(group)} ok"
-            diverged = sum(r.reason.startswith("diverged") for r in ok)
+            diverged = sum(r.diverged_epoch is not None for r in ok)
             if diverged:  # their figures are in the mean: say so beside it
                 row.status += f", {diverged} diverged"
             rows.append(row)

@@ -42,7 +42,7 @@ def _feed(cb, values):
 
 
 def test_the_session_17_run_that_ran_away_stops_after_epoch_9():
-    # val/ape_xyz_rmse of that run, epochs 1-20
+    # val/ape_xyz_rmse of that run, epochs 1-12 (of 20)
     diverged = [1.16, 0.61, 2.39, 2.76, 3.36, 5.68, 80.61, 12.53, 14.22, 55.1, 45.19, 37.84]
     cb = DivergenceStop(factor=10.0, patience=3)
     assert _feed(cb, diverged) == 9
@@ -81,7 +81,7 @@ def test_bad_settings_are_named(kw, match):
         DivergenceStop(**kw)
 
 
-def test_the_default_callbacks_watch_the_checkpoints_metric(tmp_path):
+def test_the_default_callbacks_watch_the_checkpoints_metric():
     cfg = _compose(["experiment=tunnel"])
     cb = instantiate(cfg.callbacks.divergence)
     assert isinstance(cb, DivergenceStop)
