@@ -27,5 +27,9 @@ divergence:              # stops a run whose val error stays > factor x its best
   monitor: ${callbacks.checkpoint.monitor}
   factor: 10.0
   patience: 3
+ema:                     # the weights' moving average, validated and checkpointed (docs/training.md)
+  _target_: nrio.training.callbacks.weight_ema
+  decay: null            # null: off; e.g. 0.98 (a time constant of 50 optimiser steps)
+  start_step: 0
 summary:
   _target_: nrio.training.callbacks.EpochSummary

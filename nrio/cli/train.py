@@ -96,6 +96,7 @@ def build(cfg: DictConfig):
     )
     logger = instantiate(cfg.logger) if cfg.get("logger") and "_target_" in cfg.logger else False
     callbacks = [instantiate(c) for c in (cfg.get("callbacks") or {}).values() if "_target_" in c]
+    callbacks = [c for c in callbacks if c is not None]  # a factory's "off" (callbacks.ema)
     if not cfg.trainer.get("enable_progress_bar", True):
         callbacks = [c for c in callbacks if not isinstance(c, ProgressBar)]
     if not logger:  # logger=none: nothing to monitor the learning rate into

@@ -1,5 +1,5 @@
-"""Small Lightning callbacks: a one-line summary per epoch in the run's log, and a stop for a
-run whose validation error has diverged."""
+"""Small Lightning callbacks: a one-line summary per epoch in the run's log, a stop for a run
+whose validation error has diverged, and the weights' exponential moving average."""
 
 from __future__ import annotations
 
@@ -8,6 +8,7 @@ import math
 import time
 
 import lightning as L
+from lightning.pytorch.callbacks import EMAWeightAveraging
 
 log = logging.getLogger("nrio.train")
 
@@ -94,3 +95,24 @@ class DivergenceStop(L.Callback):
         self.best = state_dict["best"]
         self.count = state_dict["count"]
         self.stopped_epoch = state_dict["stopped_epoch"]
+
+
+def weight_ema(decay: float | None = None, start_step: int = 0) -> EMAWeightAveraging | None:
+    """An exponential moving average of the weights (Lightning's `EMAWeightAveraging`), or
+    ``None`` (no callback) where ``decay`` is null, the default.
+
+    The average is updated after every optimiser step from ``start_step`` on. Validation, and
+    so the checkpoint's choice, runs on the averaged weights; the checkpoints' ``state_dict``
+    holds them (the raw weights travel beside it for a resume), so nrio-train's evaluation and
+    nrio-predict use the average. The average's time constant is 1 / (1 - decay) steps: size it
+    against the run's steps (experiment=tunnel: 17 steps an epoch, 340 in all).
+    """
+    if decay is None:
+        return None
+    if isinstance(decay, bool) or not isinstance(decay, (int, float)) or not 0.0 < decay < 1.0:
+        raise ValueError(f"callbacks.ema: decay must be a number in (0, 1) or null, not {decay!r}")
+    if isinstance(start_step, bool) or not isinstance(start_step, int) or start_step < 0:
+        raise ValueError(
+            f"callbacks.ema: start_step must be an integer >= 0, not {start_step!r}"
+        )
+    return EMAWeightAveraging(decay=float(decay), update_starting_at_step=start_step)

@@ -2,7 +2,9 @@
 
 DivergenceStop: a run whose validation error stays far above its best stops, says so in the
 log and in metrics.json, and keeps its best checkpoint; a run that only wobbles does not stop.
-EpochSummary: each line shows its own epoch's figures."""
+EpochSummary: each line shows its own epoch's figures.
+weight_ema (callbacks.ema): off by default; on, it leaves the training as it was and puts the
+averaged weights into the checkpoints."""
 
 from __future__ import annotations
 
@@ -14,9 +16,11 @@ import pytest
 import torch
 from hydra.utils import instantiate
 
-from nrio.cli.train import run
+from nrio.cli.train import build, run
 from nrio.data.synthetic import write_tiny_dataset
-from nrio.training.callbacks import DivergenceStop
+from lightning.pytorch.callbacks import EMAWeightAveraging
+
+from nrio.training.callbacks import DivergenceStop, weight_ema
 from tests.training.test_train_cli import _compose, _tiny
 
 
@@ -120,3 +124,42 @@ def test_the_epoch_summary_shows_that_epochs_own_validation(tmp_path, caplog):
         if k.startswith("ModelCheckpoint") and v.get("best_model_score") is not None
     ]
     assert shown == pytest.approx(float(state["best_model_score"]), abs=1e-4)
+
+
+def test_the_weight_ema_is_off_by_default(tmp_path):
+    tiny_root = tmp_path / "tiny"
+    write_tiny_dataset(tiny_root)
+    for extra, on in (([], False), (["callbacks.ema.decay=0.9"], True)):
+        cfg = _compose(_tiny(tiny_root, *extra))
+        cfg.paths.run_dir = str(tmp_path / "run")
+        _, _, trainer = build(cfg)
+        assert any(isinstance(c, EMAWeightAveraging) for c in trainer.callbacks) == on
+
+
+@pytest.mark.parametrize(
+    ("kw", "match"),
+    [({"decay": 1.0}, "decay must be a number in"), ({"decay": 0.9, "start_step": -1}, "start_step")],
+)
+def test_bad_ema_settings_are_named(kw, match):
+    with pytest.raises(ValueError, match=f"callbacks.ema: {match}"):
+        weight_ema(**kw)
+
+
+def test_the_ema_changes_what_is_checkpointed_not_the_training(tmp_path):
+    root = tmp_path / "tiny"
+    write_tiny_dataset(root)
+    ckpts = {}
+    for name, extra in (("off", []), ("ema", ["callbacks.ema.decay=0.5"])):
+        run(_compose(_tiny(root, "model=ug", "trainer.max_epochs=3", *extra)), tmp_path / name)
+        ckpts[name] = torch.load(tmp_path / name / "checkpoints" / "last.ckpt", weights_only=False)
+    off, ema = ckpts["off"], ckpts["ema"]
+    assert "current_model_state" not in off
+    raw, averaged = ema["current_model_state"], ema["state_dict"]
+    assert raw.keys() == off["state_dict"].keys()
+    # the same training (the average is only read) ...
+    for k, v in off["state_dict"].items():
+        torch.testing.assert_close(raw[k], v, msg=k)
+    # ... but the checkpoint (validated, evaluated, predicted from) holds the average
+    assert int(ema["averaging_state"]["n_averaged"]) == ema["global_step"] >= 2
+    assert averaged.keys() == raw.keys()
+    assert any(not torch.equal(averaged[k], raw[k]) for k in raw if raw[k].is_floating_point())
