@@ -3,9 +3,16 @@ checkpoint:              # first: trainer.checkpoint_callback, whose best model 
   dirpath: ${paths.run_dir}/checkpoints
   monitor: val/ape_xy_rmse
   mode: min
-  save_last: true
-  save_top_k: 1
+  save_last: false       # last.ckpt is last_checkpoint's (Lightning >= 2.6 writes a save_last
+  save_top_k: 1          # copy only when a best one is written: stale for a resume)
   filename: best
+last_checkpoint:         # checkpoints/last.ckpt after every epoch's validation (ckpt_path=last)
+  _target_: lightning.pytorch.callbacks.ModelCheckpoint
+  dirpath: ${paths.run_dir}/checkpoints
+  save_top_k: 1          # no monitor: the newest only, overwritten in place
+  save_last: false
+  filename: last
+  enable_version_counter: false
 step_checkpoint:         # checkpoints/step.ckpt every N optimiser steps: a killed run loses < N
   _target_: lightning.pytorch.callbacks.ModelCheckpoint
   dirpath: ${paths.run_dir}/checkpoints

@@ -119,6 +119,21 @@ def uninterrupted(root, tmp_path_factory):
     return metrics, _weights(run_dir)
 
 
+def test_last_ckpt_is_the_newest_epoch_when_the_best_is_older(root, tmp_path):
+    # Lightning >= 2.6 writes save_last's copy only when a best checkpoint is written: with a
+    # best that never improves after epoch 0, last.ckpt stayed at epoch 0 (callbacks.
+    # last_checkpoint writes it after every epoch since)
+    n = torch.get_num_threads()
+    train_cli.run(
+        _cfg(root, "callbacks.checkpoint.monitor=epoch", "callbacks.checkpoint.mode=min"), tmp_path
+    )
+    torch.set_num_threads(n)
+    best = load_checkpoint(tmp_path / "checkpoints" / "best.ckpt")
+    last = load_checkpoint(tmp_path / "checkpoints" / "last.ckpt")
+    assert (best["epoch"], best["global_step"]) == (0, 4)
+    assert (last["epoch"], last["global_step"]) == (1, 8)
+
+
 @pytest.mark.parametrize("kill", sorted(KILLS))
 def test_killed_and_resumed_run_ends_like_an_uninterrupted_one(
     kill, root, uninterrupted, tmp_path, monkeypatch
