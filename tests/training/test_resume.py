@@ -146,6 +146,26 @@ def test_killed_and_resumed_run_ends_like_an_uninterrupted_one(
     assert (tmp_path / "checkpoints" / "best.ckpt").is_file()
 
 
+def test_a_run_with_the_weights_average_resumes_like_an_uninterrupted_one(
+    root, tmp_path, monkeypatch
+):
+    # callbacks.ema (experiment=tunnel model=ir_ulsg's default): the checkpoints' state_dict is
+    # the average, the raw weights and the average's count travel beside it; a resume from the
+    # mid-epoch step.ckpt must go on with both
+    ema = "callbacks.ema.decay=0.5"
+    n = torch.get_num_threads()
+    metrics_a = train_cli.run(_cfg(root, ema), tmp_path / "a")
+    torch.set_num_threads(n)
+    metrics_b = _killed_then_resumed(root, tmp_path / "b", monkeypatch, 7, ema)
+    a = load_checkpoint(tmp_path / "a" / "checkpoints" / "last.ckpt")
+    b = load_checkpoint(tmp_path / "b" / "checkpoints" / "last.ckpt")
+    assert int(b["averaging_state"]["n_averaged"]) == int(a["averaging_state"]["n_averaged"]) == 8
+    assert _identical(a["current_model_state"], b["current_model_state"])  # the raw weights
+    assert _identical(a["state_dict"], b["state_dict"])  # the average
+    assert not _identical(a["state_dict"], a["current_model_state"])
+    assert _model_metrics(metrics_b) == _model_metrics(metrics_a)
+
+
 def test_without_the_rng_states_the_resumed_run_diverges(
     root, uninterrupted, tmp_path, monkeypatch
 ):
