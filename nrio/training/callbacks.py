@@ -112,7 +112,5 @@ def weight_ema(decay: float | None = None, start_step: int = 0) -> EMAWeightAver
     if isinstance(decay, bool) or not isinstance(decay, (int, float)) or not 0.0 < decay < 1.0:
         raise ValueError(f"callbacks.ema: decay must be a number in (0, 1) or null, not {decay!r}")
     if isinstance(start_step, bool) or not isinstance(start_step, int) or start_step < 0:
-        raise ValueError(
-            f"callbacks.ema: start_step must be an integer >= 0, not {start_step!r}"
-        )
+        raise ValueError(f"callbacks.ema: start_step must be an integer >= 0, not {start_step!r}")
     return EMAWeightAveraging(decay=float(decay), update_starting_at_step=start_step)

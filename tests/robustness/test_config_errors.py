@@ -123,7 +123,8 @@ def test_experiment_model_defaults_reach_their_variant_alone(
     # the compiled training step: decided for outdoor IR-ULSG only (rule 28)
     assert cfg.module.compile == (experiment == "outdoor" and model == "ir_ulsg")
     # the weights' moving average: decided for tunnel IR-ULSG only (rule 38)
-    assert cfg.callbacks.ema.decay == (0.98 if (experiment, model) == ("tunnel", "ir_ulsg") else None)
+    ema = 0.98 if (experiment, model) == ("tunnel", "ir_ulsg") else None
+    assert cfg.callbacks.ema.decay == ema
     validate_config(cfg)
     if model == "ir_ulsg" and experiment != "indoor":
         cfg = _compose(

@@ -15,12 +15,12 @@ from types import SimpleNamespace
 import pytest
 import torch
 from hydra.utils import instantiate
+from lightning.pytorch.callbacks import EMAWeightAveraging
 
 from nrio.cli.train import build, run
 from nrio.data.synthetic import write_tiny_dataset
-from lightning.pytorch.callbacks import EMAWeightAveraging
-
 from nrio.training.callbacks import DivergenceStop, weight_ema
+from nrio.training.checkpoint_io import load_checkpoint
 from tests.training.test_train_cli import _compose, _tiny
 
 
@@ -138,7 +138,10 @@ def test_the_weight_ema_is_off_by_default(tmp_path):
 
 @pytest.mark.parametrize(
     ("kw", "match"),
-    [({"decay": 1.0}, "decay must be a number in"), ({"decay": 0.9, "start_step": -1}, "start_step")],
+    [
+        ({"decay": 1.0}, "decay must be a number in"),
+        ({"decay": 0.9, "start_step": -1}, "start_step"),
+    ],
 )
 def test_bad_ema_settings_are_named(kw, match):
     with pytest.raises(ValueError, match=f"callbacks.ema: {match}"):
@@ -151,7 +154,7 @@ def test_the_ema_changes_what_is_checkpointed_not_the_training(tmp_path):
     ckpts = {}
     for name, extra in (("off", []), ("ema", ["callbacks.ema.decay=0.5"])):
         run(_compose(_tiny(root, "model=ug", "trainer.max_epochs=3", *extra)), tmp_path / name)
-        ckpts[name] = torch.load(tmp_path / name / "checkpoints" / "last.ckpt", weights_only=False)
+        ckpts[name] = load_checkpoint(tmp_path / name / "checkpoints" / "last.ckpt")
     off, ema = ckpts["off"], ckpts["ema"]
     assert "current_model_state" not in off
     raw, averaged = ema["current_model_state"], ema["state_dict"]
