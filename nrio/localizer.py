@@ -316,7 +316,7 @@ class _FrameULS:
         center, normal = self.plane[0], self.plane[1][:, 2]
         q = self.solver.tags_w(pose)
         reflected = q - 2 * ((q - center) @ normal)[:, None] * normal
-        if len(self.tags) >= 3:
+        if len(self.tags) >= 3 and self.solver.rotation:
             R, p = rigid_fit(self.tags, reflected)
             start = np.concatenate([p, _matrix_to_quat(R)])
         else:
@@ -350,6 +350,7 @@ class _FrameULS:
             side,
             self.plane,
             self.system,
+            self.solver.rotation,
         )
         pose, status, _, _ = self.solver.solve(ranges, mask, init)
         return pose, status
@@ -411,10 +412,22 @@ def rigid_fit(tags_b: np.ndarray, q: np.ndarray, w: np.ndarray | None = None):
     return R, mq - R @ mt
 
 
-def linear_init(ranges, mask, anchors, tags_b, planar, height, side=-1.0, plane=None, system=None):
+def linear_init(
+    ranges,
+    mask,
+    anchors,
+    tags_b,
+    planar,
+    height,
+    side=-1.0,
+    plane=None,
+    system=None,
+    rotation=True,
+):
     """The initial pose [7] of `solve_poses` (`nrio.lsq.uls._initial_state`) for one frame
     (``plane``: `anchor_plane` of the anchors, computed when not given; ``system``: the
-    `_LinearTags` of these anchors and tags, built when not given)."""
+    `_LinearTags` of these anchors and tags, built when not given; ``rotation`` False: the
+    tags cannot fix it, identity)."""
     centroid = anchors.mean(0)
     if plane is None and not planar:
         plane = anchor_plane(anchors)
@@ -429,7 +442,7 @@ def linear_init(ranges, mask, anchors, tags_b, planar, height, side=-1.0, plane=
         # 2-D weighted Kabsch on complex numbers: q ~ e^(i yaw) t + xy
         zq, zt = q[:, 0] + 1j * q[:, 1], tags_b[:, 0] + 1j * tags_b[:, 1]
         mq, mt = (w @ zq) / n, (w @ zt) / n
-        yaw = float(np.angle(w @ (np.conj(zt - mt) * (zq - mq)))) if n >= 2 else 0.0
+        yaw = float(np.angle(w @ (np.conj(zt - mt) * (zq - mq)))) if n >= 2 and rotation else 0.0
         xy = mq - np.exp(1j * yaw) * mt
         xy = (xy.real, xy.imag)
         return np.array([xy[0], xy[1], height, 0.0, 0.0, np.sin(yaw / 2), np.cos(yaw / 2)])
@@ -442,7 +455,7 @@ def linear_init(ranges, mask, anchors, tags_b, planar, height, side=-1.0, plane=
     w = usable.astype(np.float64)
     n = w.sum()
     R = np.eye(3)
-    if n >= 3:
+    if n >= 3 and rotation:
         R, p = rigid_fit(tags_b, q, w)
     elif n > 0:  # rotation unknown: identity, the body on the tags
         p = (w @ q) / n - R @ (w @ tags_b) / n

@@ -283,4 +283,4 @@ class ULSKnn(ULSCalib):
             else:
                 poses[k] = prev if prev is not None else pose
         info = {"status": status, "num_ranges": num_ranges, "dop": dop}
-        return Trajectory(seq.t, poses, valid, info)
+        return Trajectory(seq.t, poses, valid, info, rot_valid=np.full(T, solver.rotation))

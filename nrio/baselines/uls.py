@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 
 from nrio.data.sequence import Sequence
@@ -15,7 +16,8 @@ class ULS:
 
     Frames the solver flags (too few ranges, degenerate geometry, mirror-ambiguous) are marked
     invalid and carry the last valid pose forward. ``side`` (-1 / +1, coplanar anchors only)
-    overrides the sequences' ``body_side``.
+    overrides the sequences' ``body_side``. With tags that cannot fix the rotation (one tag, or
+    tags on a line) the position alone is solved and the rotation is not scored.
     """
 
     needs_training = False
@@ -58,7 +60,7 @@ class ULS:
             "num_ranges": res.num_ranges.numpy(),
             "dop": res.dop.double().numpy(),
         }
-        return Trajectory(seq.t, poses, valid, info)
+        return Trajectory(seq.t, poses, valid, info, rot_valid=np.full(len(valid), res.rotation))
 
 
 class ULSCalib(ULS):

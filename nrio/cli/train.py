@@ -221,8 +221,12 @@ def run(cfg: DictConfig, run_dir: Path) -> dict[str, float]:
         }
         trainer.logger.log_hyperparams(hp, final)
     test_key = f"{name}/test/ape_xy_rmse"
+    total = time.perf_counter() - t_start
+    metrics[f"{name}/train/total_s"] = total  # the whole run, the baselines' passes included
+    write_json(run_dir / "metrics.json", metrics)
     log.info(
-        "done in %.0f s: %s = %s; outputs in %s",
+        "done in %.0f s (training and the model's passes %.0f s): %s = %s; outputs in %s",
+        total,
         metrics[f"{name}/train/wall_s"],
         test_key,
         f"{metrics[test_key]:.4f} m" if test_key in metrics else "n/a",

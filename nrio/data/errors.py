@@ -28,3 +28,8 @@ class DataFormatError(ValueError):
             if part
         )
         super().__init__(f"{self.path}: {where + ': ' if where else ''}{message}")
+
+
+def plain(x, digits: int = 3) -> str:
+    """A number as data messages print it: ``1734501485.500``, never ``np.float64(...)``."""
+    return f"{float(x):.{digits}f}"

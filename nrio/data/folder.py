@@ -13,6 +13,7 @@ second time.
 from __future__ import annotations
 
 import hashlib
+import logging
 import os
 import re
 import tempfile
@@ -22,12 +23,16 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import yaml
+from scipy.spatial.transform import Rotation
 
-from nrio.data.errors import DataFormatError
+from nrio.data.errors import DataFormatError, plain
 from nrio.data.report import DataReport
 from nrio.data.sequence import Meta, Sequence
+from nrio.data.steps import check_options, resample, step_fill
 
-CACHE_VERSION = 2
+log = logging.getLogger("nrio.data")
+
+CACHE_VERSION = 3
 ANCHOR_COLUMNS = ["anchor_id", "x", "y", "z"]
 TAG_COLUMNS = ["tag_id", "x", "y", "z"]
 RANGE_COLUMNS = ["t", "tag_id", "anchor_id", "range"]
@@ -138,7 +143,10 @@ def _check_times(path: Path, t: np.ndarray, strict: bool) -> None:
         i = int(np.argmax(bad)) + 1
         kind = "not increasing" if strict else "decreasing"
         raise DataFormatError(
-            path, f"timestamps {kind}: t={t[i]!r} after t={t[i - 1]!r}", line=i + 2, column="t"
+            path,
+            f"timestamps {kind}: t={plain(t[i], 6)} after t={plain(t[i - 1], 6)}",
+            line=i + 2,
+            column="t",
         )
 
 
@@ -227,10 +235,16 @@ def _index_ids(path: Path, col: pd.Series, ids: list[str], column: str, table: s
     return idx
 
 
-def _read_meta(seq_dir: Path) -> Meta:
+CORRECTIONS = ("gt_time_offset", "imu_time_offset", "imu_rotation")
+
+
+def _read_meta(seq_dir: Path) -> tuple[Meta, dict]:
+    """The sequence's `Meta` and the corrections meta.yaml asks to apply on load
+    (`CORRECTIONS`: seconds added to the ground truth's / IMU's times, the IMU's rotation in
+    the body frame as a unit quaternion x y z w)."""
     path = seq_dir / "meta.yaml"
     if not path.is_file():
-        return Meta()
+        return Meta(), {}
     try:
         d = yaml.safe_load(path.read_text()) or {}
     except yaml.YAMLError as e:
@@ -241,8 +255,22 @@ def _read_meta(seq_dir: Path) -> Meta:
         raise DataFormatError(path, f"key 'planar' must be true or false, got {d['planar']!r}")
     if d.get("planar") and not isinstance(d.get("height"), (int, float)):
         raise DataFormatError(path, "key 'height' (a number, metres) is required when planar")
+    fix = {k: d.pop(k) for k in CORRECTIONS if k in d and d[k] is not None}
+    for k in ("gt_time_offset", "imu_time_offset"):
+        v = fix.get(k)
+        if v is not None and (isinstance(v, bool) or not isinstance(v, (int, float))):
+            raise DataFormatError(path, f"key {k!r} must be a number of seconds, got {v!r}")
+    q = fix.get("imu_rotation")
+    if q is not None:
+        ok = isinstance(q, list) and len(q) == 4
+        ok = ok and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in q)
+        if not ok or abs(float(np.linalg.norm(q)) - 1.0) > 1e-3:
+            raise DataFormatError(
+                path, f"key 'imu_rotation' must be a unit quaternion [qx, qy, qz, qw], got {q!r}"
+            )
+        fix["imu_rotation"] = [float(x) for x in np.asarray(q, float) / np.linalg.norm(q)]
     try:
-        return Meta.from_dict(d)
+        return Meta.from_dict(d), fix
     except ValueError as e:
         raise DataFormatError(path, str(e)) from None
 
@@ -260,13 +288,20 @@ def _parse_sequence(
     anchor_ids, anchors = _read_points(required["anchors"], "anchor_id", ANCHOR_COLUMNS)
     tag_ids, tags = _read_points(required["tags"], "tag_id", TAG_COLUMNS)
     t, ranges, mask = _read_ranges(required["ranges"], tag_ids, anchor_ids, on_invalid, report)
+    report.check_steps(t, mask)
+    meta, fix = _read_meta(seq_dir)  # the corrections to apply on load
+    report.applied = dict(fix)
     kw = {}
     p = find_file(seq_dir, "imu")
     if p is not None:
         df = read_table(p, IMU_COLUMNS)
         kw["imu_t"] = df["t"].to_numpy(dtype=np.float64, copy=True)
         _check_times(p, kw["imu_t"], strict=True)
+        kw["imu_t"] += float(fix.get("imu_time_offset", 0.0))
         kw["imu"] = df[IMU_COLUMNS[1:]].to_numpy(dtype=np.float64, copy=True)
+        if "imu_rotation" in fix:  # IMU frame -> body frame, accelerometer and gyroscope
+            R = Rotation.from_quat(fix["imu_rotation"]).as_matrix()
+            kw["imu"] = np.concatenate([kw["imu"][:, :3] @ R.T, kw["imu"][:, 3:] @ R.T], axis=1)
         report.check_imu(kw["imu_t"], t)
     p = find_file(seq_dir, "groundtruth")
     if p is not None:
@@ -282,23 +317,26 @@ def _parse_sequence(
                 p, f"quaternion norm {norm[i]:.6f} is not 1 (within 1e-3)", line=i + 2, column="qw"
             )
         # Renormalise only rows that need it, so that written data reads back bit-exact.
-        fix = np.abs(norm - 1.0) > 1e-12
-        gt[fix, 3:] /= norm[fix, None]
+        off_unit = np.abs(norm - 1.0) > 1e-12
+        gt[off_unit, 3:] /= norm[off_unit, None]
+        kw["gt_t"] += float(fix.get("gt_time_offset", 0.0))
         gt_t = kw["gt_t"]
-        if t[0] < gt_t[0] - GT_COVER_TOL or t[-1] > gt_t[-1] + GT_COVER_TOL:
-            outside = int(((t < gt_t[0] - GT_COVER_TOL) | (t > gt_t[-1] + GT_COVER_TOL)).sum())
+        outside = (t < gt_t[0] - GT_COVER_TOL) | (t > gt_t[-1] + GT_COVER_TOL)
+        if outside.all():
             raise DataFormatError(
                 p,
-                f"ground truth spans [{gt_t[0]!r}, {gt_t[-1]!r}] s but {outside} range step(s) lie "
-                f"outside it (steps span [{t[0]!r}, {t[-1]!r}] s); trim ranges.csv to the "
-                "ground truth, or drop this file to use the sequence for prediction only",
+                f"ground truth spans [{plain(gt_t[0])}, {plain(gt_t[-1])}] s and no range step "
+                f"lies inside it (the steps span [{plain(t[0])}, {plain(t[-1])}] s): a clock "
+                "offset? (meta.yaml's gt_time_offset, docs/data_format.md) Or drop this file to "
+                "use the sequence for prediction only",
                 column="t",
             )
+        report.steps_outside_gt = int(outside.sum())
         kw["gt"] = gt
         report.gt_samples = len(gt_t)
-    meta = _read_meta(seq_dir)
     seq = Sequence(name, anchor_ids, anchors, tag_ids, tags, t, ranges, mask, meta=meta, **kw)
     report.check_anchors(anchors, planar=meta.planar, body_side=meta.body_side)
+    report.check_alignment(seq)
     return seq, report
 
 
@@ -461,14 +499,23 @@ _SLICE = re.compile(r"^(?P<name>[^\[\]]+)\[(?P<start>[0-9.]*):(?P<stop>[0-9.]*)\
 
 
 def read_split(
-    root: str | Path, specs: list[str], cache: bool = True, on_invalid: str = "error"
+    root: str | Path,
+    specs: list[str],
+    cache: bool = True,
+    on_invalid: str = "error",
+    resample_hz: float | None = None,
+    resample_max_age_s: float = 0.25,
 ) -> list[Sequence]:
     """Read the sequences of one split of a dataset directory.
 
     Each spec is a sequence directory name, optionally with a fractional slice of its steps:
     ``"fast"``, ``"fast[0:0.85]"`` (the first 85 %), ``"fast[0.85:]"`` (the rest).
-    ``on_invalid`` is passed to `read_sequence`.
+    ``on_invalid`` is passed to `read_sequence`. With ``resample_hz`` the steps are assembled
+    at that rate from the ranges (`nrio.data.steps.resample`, each pair's latest range at most
+    ``resample_max_age_s`` old) before any slice is taken.
     """
+    if resample_hz is not None:
+        check_options(resample_hz, resample_max_age_s)
     root = Path(root)
     if not root.is_dir():
         raise DataFormatError(root, "dataset directory not found")
@@ -477,7 +524,21 @@ def read_split(
         spec = str(spec).strip()
         m = _SLICE.match(spec)
         name = m["name"] if m else spec
-        seq = read_sequence(root / name, name=name, cache=cache, on_invalid=on_invalid)
+        seq, report = read_sequence_report(root / name, name, cache=cache, on_invalid=on_invalid)
+        report.log(resampled=resample_hz is not None)
+        if resample_hz is not None:
+            n = seq.num_steps
+            seq = resample(seq, resample_hz, resample_max_age_s)
+            log.info(
+                "%s: %d steps at %g Hz assembled from %d range steps (ranges at most %g s old); "
+                "%.0f %% of the steps' pairs in range filled",
+                name,
+                seq.num_steps,
+                resample_hz,
+                n,
+                resample_max_age_s,
+                100 * step_fill(seq.t, seq.mask),
+            )
         if m:
             start = float(m["start"]) if m["start"] else 0.0
             stop = float(m["stop"]) if m["stop"] else 1.0

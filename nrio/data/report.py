@@ -14,6 +14,7 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
+from nrio.data.errors import plain
 from nrio.geometry.nominal import anchor_plane
 
 log = logging.getLogger("nrio.data")
@@ -21,6 +22,8 @@ log = logging.getLogger("nrio.data")
 IMU_GAP_FACTOR = 3.0  # an IMU interval longer than this many median intervals is a gap
 IMU_RATE_BLOCK = 100  # samples per block when looking for rate changes
 IMU_RATE_TOL = 0.1  # a block whose median rate differs by more than 10 % is a rate change
+CLOCK_WARN_S = 0.05  # s: a ground-truth clock offset above this is warned about
+GRAVITY_WARN_DEG = 10.0  # deg: an IMU gravity direction further off "up" is warned about
 
 
 @dataclass
@@ -37,6 +40,15 @@ class DataReport:
         imu_samples, imu_rate_hz, imu_gaps, imu_max_gap_s, imu_rates_hz: IMU statistics
             (``imu_rates_hz`` lists the distinct block rates when the rate changes).
         gt_samples: ground-truth samples (0: none; fine for prediction, an error for training).
+        steps_outside_gt: range steps outside the ground truth's time span (not scored, not
+            trained on).
+        step_fill: the median share of the tag-anchor pairs in range that a step holds
+            (`nrio.data.steps.step_fill`): below 0.5 the ranges look asynchronous.
+        pair_rate_hz: the median rate of one tag-anchor pair's ranges.
+        clock_offset_s: the shift of the ground truth's times that best explains the ranges
+            (`nrio.data.alignment.estimate_gt_time_offset`), on top of any applied one.
+        gravity_tilt_deg: the angle between up and the IMU's mean specific force in W.
+        applied: the meta.yaml corrections applied on load (time offsets, IMU rotation).
         warnings: one line per problem found.
     """
 
@@ -52,6 +64,12 @@ class DataReport:
     imu_max_gap_s: float = 0.0
     imu_rates_hz: list[float] = field(default_factory=list)
     gt_samples: int = 0
+    steps_outside_gt: int = 0
+    step_fill: float = 1.0
+    pair_rate_hz: float | None = None
+    clock_offset_s: float | None = None
+    gravity_tilt_deg: float | None = None
+    applied: dict[str, object] = field(default_factory=dict)
     warnings: list[str] = field(default_factory=list)
 
     # ----------------------------------------------------------------- filling
@@ -83,7 +101,8 @@ class DataReport:
             i = int(np.argmax(dt))
             self.warnings.append(
                 f"IMU has {self.imu_gaps} gap(s) longer than {IMU_GAP_FACTOR:g}x its median "
-                f"interval {med * 1e3:.3g} ms; the longest is {dt[i]:.3g} s after t={imu_t[i]!r}"
+                f"interval {med * 1e3:.3g} ms; the longest is {dt[i]:.3g} s after "
+                f"t={plain(imu_t[i])}"
             )
         n = len(dt) // IMU_RATE_BLOCK
         if n >= 2:
@@ -95,14 +114,62 @@ class DataReport:
                 first = int(np.argmax(off)) * IMU_RATE_BLOCK
                 self.warnings.append(
                     f"IMU rate changes: {len(rates)} distinct rates {self.imu_rates_hz} Hz "
-                    f"(median {self.imu_rate_hz:.4g} Hz), first change near t={imu_t[first]!r}"
+                    f"(median {self.imu_rate_hz:.4g} Hz), first change near t={plain(imu_t[first])}"
                 )
         if steps_t is not None and len(steps_t):
             if imu_t[0] > steps_t[0] or imu_t[-1] < steps_t[-1]:
                 self.warnings.append(
-                    f"IMU [{imu_t[0]!r}, {imu_t[-1]!r}] s does not cover the range steps "
-                    f"[{steps_t[0]!r}, {steps_t[-1]!r}] s"
+                    f"IMU [{plain(imu_t[0])}, {plain(imu_t[-1])}] s does not cover the range steps "
+                    f"[{plain(steps_t[0])}, {plain(steps_t[-1])}] s"
                 )
+
+    def check_steps(self, t: np.ndarray, mask: np.ndarray) -> None:
+        """How full the steps are (`step_fill`) and the median per-pair range rate."""
+        from nrio.data.steps import step_fill
+
+        self.step_fill = step_fill(t, mask)
+        flat = mask.reshape(len(t), -1)
+        rates = []
+        for col in flat.T:
+            k = np.flatnonzero(col)
+            if len(k) >= 2 and t[k[-1]] > t[k[0]]:
+                rates.append((len(k) - 1) / (t[k[-1]] - t[k[0]]))
+        self.pair_rate_hz = float(np.median(rates)) if rates else None
+
+    def check_alignment(self, seq) -> None:
+        """Warn when the ranges fit a shifted ground-truth clock clearly better
+        (> `CLOCK_WARN_S`), or when the IMU's gravity disagrees with the ground truth's
+        attitude (> `GRAVITY_WARN_DEG`)."""
+        from nrio.data.alignment import MIN_GAIN, estimate_gt_time_offset, gravity_tilt_deg
+
+        est = estimate_gt_time_offset(seq)
+        if est is not None:
+            offset, best, at_zero = est
+            self.clock_offset_s = offset
+            if abs(offset) > CLOCK_WARN_S and best < MIN_GAIN * at_zero:
+                given = self.applied.get("gt_time_offset", 0.0)
+                self.warnings.append(
+                    f"the ranges fit the ground truth best with its times shifted by "
+                    f"{plain(offset)} s (range misfit {best:.3f} m against {at_zero:.3f} m "
+                    f"unshifted): a clock offset? set gt_time_offset: {plain(given + offset)} "
+                    "in meta.yaml (docs/data_format.md, Clocks and mounting)"
+                )
+        tilt = gravity_tilt_deg(seq)
+        if tilt is not None:
+            self.gravity_tilt_deg = tilt
+            if tilt > GRAVITY_WARN_DEG:
+                self.warnings.append(
+                    f"the IMU's mean specific force points {tilt:.0f} deg away from up in the "
+                    "ground truth's attitude (at rest it should read +9.8 m/s^2 along up): is "
+                    "the IMU mounted rotated in the body? set imu_rotation in meta.yaml "
+                    "(docs/data_format.md, Clocks and mounting)"
+                )
+
+    @property
+    def asynchronous(self) -> bool:
+        from nrio.data.steps import ASYNC_FILL
+
+        return self.step_fill < ASYNC_FILL
 
     def check_anchors(
         self, anchors_w: np.ndarray, planar: bool = False, body_side: str | None = None
@@ -146,11 +213,28 @@ class DataReport:
         parts.append(
             f"{self.gt_samples} ground-truth poses" if self.gt_samples else "no ground truth"
         )
+        if self.steps_outside_gt:
+            parts.append(
+                f"{self.steps_outside_gt} range step(s) outside the ground truth's span (not "
+                "scored, not trained on)"
+            )
         return f"{self.source}: " + "; ".join(parts)
 
-    def log(self, logger: logging.Logger = log) -> None:
-        """One INFO line, plus one WARNING per dropped reason and per problem."""
+    def log(self, logger: logging.Logger = log, resampled: bool = False) -> None:
+        """One INFO line, plus one WARNING per dropped reason and per problem (and one for
+        asynchronous ranges unless ``resampled``: steps are being assembled from them)."""
         logger.info("loaded %s", self.summary())
+        if self.asynchronous and not resampled:
+            rate = f"{self.pair_rate_hz:.3g} Hz" if self.pair_rate_hz else "an unknown rate"
+            logger.warning(
+                "%s: the ranges look asynchronous (each with its own timestamp): the median step "
+                "holds %.0f %% of the tag-anchor pairs measured around it, and least squares "
+                "and the graph models need synchronous steps; set data.resample_hz (the pairs "
+                "are ranged at %s) to assemble them (docs/data_format.md, Asynchronous ranges)",
+                self.source,
+                100 * self.step_fill,
+                rate,
+            )
         for r, n in sorted(self.dropped.items()):
             logger.warning(
                 "%s: dropped %d range row(s): %s (first at line %s)",

@@ -134,7 +134,7 @@ class Sequence:
                 i = int(np.argmax(np.diff(v) <= 0)) + 1
                 raise ValueError(
                     f"{where}: {key} is not strictly increasing at index {i} "
-                    f"({v[i - 1]!r} then {v[i]!r})"
+                    f"({float(v[i - 1]):.6f} then {float(v[i]):.6f})"
                 )
         r = self.ranges[self.mask]
         bad = ~(np.isfinite(r) & (r > 0))
@@ -190,6 +190,28 @@ class Sequence:
         if self.gt is None:
             raise ValueError(f"sequence {self.name!r} has no ground truth")
         return interpolate_poses(self.gt_t, self.gt, self.t)
+
+    def gt_covered(self, tol: float = 1e-6) -> np.ndarray:
+        """[T] True at the steps inside the ground truth's time span (all False without one)."""
+        if self.gt_t is None:
+            return np.zeros(self.num_steps, dtype=bool)
+        return (self.t >= self.gt_t[0] - tol) & (self.t <= self.gt_t[-1] + tol)
+
+    def within_gt(self) -> Sequence:
+        """The steps inside the ground truth's time span (the sequence itself if all are), under
+        the same name: what training and fitting use.
+
+        Raises:
+            ValueError: if there is no ground truth or no step lies inside its span.
+        """
+        covered = self.gt_covered()
+        if covered.all():
+            return self
+        if not covered.any():
+            what = "has no ground truth" if self.gt_t is None else "has no step inside its span"
+            raise ValueError(f"sequence {self.name!r} {what}")
+        k = np.flatnonzero(covered)
+        return self.time_slice(int(k[0]), int(k[-1]) + 1, name=self.name)
 
     def time_slice(self, start: int, stop: int, name: str | None = None) -> Sequence:
         """Steps ``start:stop`` with the IMU and ground truth samples of that time span."""

@@ -8,15 +8,22 @@ from rich.table import Table
 COLUMNS = (
     ("ape_xy_rmse", "xy RMSE [m]", "{:.4f}"),
     ("ape_xyz_rmse", "xyz RMSE [m]", "{:.4f}"),
-    ("ape_rot_deg_rmse", "rot RMSE [deg]", "{:.2f}"),
+    ("ape_rot_deg_rmse", "rot RMSE [deg]", "{:.2f}"),  # "n/a": no rotation estimated
     ("valid_fraction", "valid", "{:.1%}"),
     ("num_frames", "frames", "{:d}"),
     ("frames_per_s", "frames/s", "{:,.0f}"),
 )
 
 
+LOW_VALID_MARK = " (!)"
+
+
 def print_table(metrics: dict[str, float], methods: list[str], splits: list[str]) -> None:
-    """One row per method and split (pooled), then one per sequence."""
+    """One row per method and split (pooled), then one per sequence.
+
+    A split where the method estimated fewer than half of the frames (``low_valid``) has its
+    valid share marked "(!)"; a rotation column reads "n/a" where no rotation was estimated.
+    """
     table = Table(title="APE (no alignment)")
     table.add_column("method")
     table.add_column("split")
@@ -38,6 +45,18 @@ def print_table(metrics: dict[str, float], methods: list[str], splits: list[str]
                 cells = []
                 for key, _, fmt in COLUMNS:
                     v = metrics.get(base + key)
-                    cells.append("-" if v is None else fmt.format(int(v) if fmt == "{:d}" else v))
+                    if v is None:
+                        scored = base + "ape_xy_rmse" in metrics
+                        cells.append("n/a" if key == "ape_rot_deg_rmse" and scored else "-")
+                        continue
+                    cell = fmt.format(int(v) if fmt == "{:d}" else v)
+                    if key == "valid_fraction" and metrics.get(base + "low_valid"):
+                        cell += LOW_VALID_MARK
+                    cells.append(cell)
                 table.add_row(m, s, seq, *cells)
     Console(width=140).print(table)
+    if any(k.endswith("/low_valid") for k in metrics):
+        Console(width=140).print(
+            f"{LOW_VALID_MARK.strip()}: the method estimated fewer than half of the split's "
+            "frames; its figures are mostly of held poses"
+        )

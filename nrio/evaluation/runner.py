@@ -9,6 +9,7 @@ data), ``<method>/<split>/cond/<condition>/<metric>`` (pooled over the frames of
 from __future__ import annotations
 
 import json
+import logging
 import os
 import re
 import time
@@ -27,9 +28,17 @@ from nrio.evaluation.conditions import (
     recovery_times,
     write_errors_csv,
 )
-from nrio.evaluation.metrics import concat_errors, frame_errors, summarize
+from nrio.evaluation.metrics import (
+    LOW_VALID_FRACTION,
+    concat_errors,
+    frame_errors,
+    gt_covered,
+    summarize,
+)
 from nrio.evaluation.tum import write_tum
 from nrio.geometry.poses import interpolate_poses
+
+log = logging.getLogger("nrio.evaluation")
 
 
 def safe_name(name: str) -> str:
@@ -68,7 +77,7 @@ def evaluate_method(
             continue
         if warmup:
             method.estimate(seqs[0].time_slice(0, min(len(seqs[0]), 200)))
-        parts, valids, frames, seconds = [], [], 0, 0.0
+        parts, valids, frames, seconds, outside = [], [], 0, 0.0, 0
         cond_parts: dict[str, list] = {c: [] for c in CONDITIONS}
         recovery: list[float] = []
         recovery_before: list[float] = []
@@ -88,19 +97,33 @@ def evaluate_method(
             trajectories[split][seq.name] = traj
             if base is not None:
                 write_tum(base / f"{safe_name(seq.name)}.tum", traj.t, traj.poses)
-                if seq.has_gt:
-                    write_tum(
-                        base / f"{safe_name(seq.name)}.gt.tum",
-                        traj.t,
-                        interpolate_poses(seq.gt_t, seq.gt, traj.t),
-                    )
             if not seq.has_gt:
                 continue
+            # Only frames inside the ground truth's span are scored; the others are counted.
+            covered = gt_covered(seq, traj.t)
+            outside += int((~covered).sum())
+            if not covered.any():
+                log.warning(
+                    "%s/%s/%s: no frame lies inside the ground truth's span: not scored",
+                    name,
+                    split,
+                    seq.name,
+                )
+                continue
+            traj = traj if covered.all() else traj.subset(covered)
+            if base is not None:
+                write_tum(
+                    base / f"{safe_name(seq.name)}.gt.tum",
+                    traj.t,
+                    interpolate_poses(seq.gt_t, seq.gt, traj.t),
+                )
             err = frame_errors(traj, seq)
             parts.append(err)
             valids.append(traj.valid)
             for k, v in summarize(err, traj.valid).items():
                 metrics[f"{name}/{split}/{seq.name}/{k}"] = v
+            if not covered.all():
+                metrics[f"{name}/{split}/{seq.name}/frames_outside_gt"] = int((~covered).sum())
             labels = labels_for(seq, data_root)
             aligned = found = None
             if labels is not None:
@@ -124,6 +147,24 @@ def evaluate_method(
         if parts:
             for k, v in summarize(concat_errors(parts), np.concatenate(valids)).items():
                 metrics[f"{name}/{split}/{k}"] = v
+            if outside:
+                metrics[f"{name}/{split}/frames_outside_gt"] = outside
+                log.info(
+                    "%s/%s: %d frame(s) outside the ground truth's span were not scored",
+                    name,
+                    split,
+                    outside,
+                )
+            valid_fraction = metrics[f"{name}/{split}/valid_fraction"]
+            if valid_fraction < LOW_VALID_FRACTION:
+                metrics[f"{name}/{split}/low_valid"] = 1
+                log.warning(
+                    "%s/%s: the method estimated only %.1f %% of the frames (the rest carry an "
+                    "earlier pose): its figures describe held poses, not estimates",
+                    name,
+                    split,
+                    100 * valid_fraction,
+                )
         for c, cp in cond_parts.items():
             if cp:
                 pooled = concat_errors([e for e, _ in cp])

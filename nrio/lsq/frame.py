@@ -36,6 +36,7 @@ from nrio.lsq.uls import (
     STATUS_TOO_FEW,
     check_min_anchors,
     check_options,
+    rotation_observable,
 )
 
 BACKENDS = ("auto", "numba", "numpy")
@@ -128,6 +129,9 @@ class FrameSolver:
     right by a rotation vector. Returns the pose [7], the status, the number of ranges and
     the position dilution of precision, with the same flags as `solve_poses`. ``backend``:
     "auto", "numba" or "numpy" (module docstring); ``self.backend`` is the one in use.
+    ``rotation`` as in `solve_poses`: False (or None with tags that cannot fix the rotation)
+    solves the position alone at the initial pose's rotation, in numpy (the compiled loop
+    solves full poses only).
     """
 
     def __init__(
@@ -147,16 +151,18 @@ class FrameSolver:
         tol: float = 1e-8,
         step_tol: float = 1e-5,
         backend: str = "auto",
+        rotation: bool | None = None,
     ):
         check_options(residual, robust, planar, height)
         check_min_anchors(min_anchors)
-        self.backend = resolve_backend(backend)
+        self.rotation = rotation_observable(tags_b, planar) if rotation is None else rotation
+        self.backend = resolve_backend(backend) if self.rotation else "numpy"
         self.max_residual, self.min_anchors = max_residual, min_anchors
         self.anchors, self.tags = anchors_w, tags_b
         self.planar, self.height = planar, height
         self.residual, self.robust, self.scale = residual, robust, robust_scale
         self.max_dop, self.max_iters, self.tol, self.step_tol = max_dop, max_iters, tol, step_tol
-        self.dof = 3 if planar else 6
+        self.dof = (3 if planar else 6) if self.rotation else (2 if planar else 3)
         self.tags_skew = _skew(tags_b)  # [M,3,3]
         self._J0 = np.zeros((len(tags_b), 3, self.dof))
         self._J0[:, 0, 0] = self._J0[:, 1, 1] = 1.0
@@ -182,7 +188,9 @@ class FrameSolver:
 
     def _step(self, st, dx):
         if self.planar:
-            return st + dx
+            return st + (dx if self.rotation else np.append(dx, 0.0))
+        if not self.rotation:
+            return (st[0] + dx, st[1])
         return (st[0] + dx[:3], st[1] @ rotvec_to_matrix(dx[3:]))
 
     def _tags(self, st, jac: bool = True):
@@ -194,14 +202,16 @@ class FrameSolver:
             if not jac:
                 return q, None
             J = self._J0.copy()
-            J[:, :, 2] = self.tags @ np.array([[-s, -c, 0.0], [c, -s, 0.0], [0.0, 0.0, 0.0]]).T
+            if self.rotation:
+                J[:, :, 2] = self.tags @ np.array([[-s, -c, 0.0], [c, -s, 0.0], [0, 0, 0.0]]).T
             return q, J
         p, R = st
         q = self.tags @ R.T + p
         if not jac:
             return q, None
         J = self._J0.copy()
-        J[:, :, 3:] = -R @ self.tags_skew  # d(R exp(w) t)/dw = -R [t]x
+        if self.rotation:
+            J[:, :, 3:] = -R @ self.tags_skew  # d(R exp(w) t)/dw = -R [t]x
         return q, J
 
     def _residuals(self, st, d, jac: bool, residual: str | None = None, newton_w=None):
@@ -228,7 +238,9 @@ class FrameSolver:
         s2 = 2 * rw.sum(1)  # [M]: 2 sum_a w r, the curvature of the squared residual in q
         gq = 2 * (rw[..., None] * diff).sum(1)  # [M,3] sum_a w r dr/dq
         C = (Jq * s2[:, None, None]).reshape(-1, self.dof).T @ Jq.reshape(-1, self.dof)
-        if self.planar:
+        if not self.rotation:  # q is linear in the position: no curvature of q
+            pass
+        elif self.planar:
             t = self.tags
             c, sn = math.cos(st[2]), math.sin(st[2])
             C[2, 2] -= float(gq[:, 0] @ (c * t[:, 0] - sn * t[:, 1]))

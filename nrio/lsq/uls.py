@@ -5,7 +5,10 @@ All frames of a sequence are solved at once in torch: a closed-form linear initi
 Levenberg-Marquardt with analytic Jacobians. No Python loop runs over frames.
 
 Unknowns: 6-DoF (position in W and a rotation, updated on the right by a rotation vector) or,
-for planar sequences, x, y and yaw at a known body height.
+for planar sequences, x, y and yaw at a known body height. Where the tags cannot fix the
+rotation (one tag, or all tags within `TAG_LINE_TOL` of a line; planar: of one point), only the
+position is solved (3 unknowns; 2 when planar) at a fixed rotation (the initial pose's, else
+identity), and `LSResult.rotation` is False: the returned rotation is no estimate.
 
 Residuals (per valid tag-anchor range d, tag position q in W, anchor a):
 - ``squared``: ||q - a||^2 - d^2  (the paper's residual)
@@ -55,6 +58,7 @@ LM_DAMPING0 = 1e-3  # initial Levenberg-Marquardt damping, relative to diag(J^T 
 MIRROR_SIGMA_FLOOR = 0.01  # m: the smallest range noise the mirror test assumes
 MIRROR_THRESHOLD = 10.83  # cost gap (in residual variances) of a clear winner: chi2(1) at 0.999
 MIRROR_TOL = 0.05  # m: mirror solutions whose tags lie closer than this are one solution
+TAG_LINE_TOL = 0.03  # m: tags all closer than this to one line (planar: point) fix no rotation
 RESIDUALS = ("squared", "range")
 ROBUST = (None, "huber", "cauchy")
 
@@ -72,6 +76,8 @@ class LSResult:
         dop: [T] position dilution of precision sqrt(tr((J^T J)^-1)) of the range residual at
             the solution: the position RMSE per metre of range noise (CRLB with sigma = 1).
         iterations: LM iterations run.
+        rotation: whether the rotation was solved; False: position only (the tags cannot fix
+            it, `rotation_observable`), and the poses' rotation is the initial one.
     """
 
     poses: Tensor
@@ -80,6 +86,7 @@ class LSResult:
     cost: Tensor
     dop: Tensor
     iterations: int
+    rotation: bool = True
 
     @property
     def valid(self) -> Tensor:
@@ -107,6 +114,7 @@ class _Pose6:
     """State: position p [T,3] and rotation R [T,3,3]; update [dp, dtheta] (right perturbation)."""
 
     dof = 6
+    pos_dof = 3
 
     def __init__(self, p: Tensor, R: Tensor):
         self.p, self.R = p, R
@@ -155,7 +163,7 @@ class _Pose6:
         return torch.cat([self.p, roma.rotmat_to_unitquat(self.R)], dim=-1)
 
     def take(self, idx: Tensor) -> _Pose6:
-        return _Pose6(self.p[idx], self.R[idx])
+        return type(self)(self.p[idx], self.R[idx])
 
     def put(self, idx: Tensor, other: _Pose6) -> None:
         self.p[idx], self.R[idx] = other.p, other.R
@@ -165,6 +173,7 @@ class _PosePlanar:
     """State: x, y, yaw [T,3] at a known height."""
 
     dof = 3
+    pos_dof = 2
 
     def __init__(self, xyyaw: Tensor, height: float):
         self.x, self.height = xyyaw, height
@@ -208,10 +217,62 @@ class _PosePlanar:
         return torch.cat([self.x[:, :2], z, quat], dim=-1)
 
     def take(self, idx: Tensor) -> _PosePlanar:
-        return _PosePlanar(self.x[idx], self.height)
+        return type(self)(self.x[idx], self.height)
 
     def put(self, idx: Tensor, other: _PosePlanar) -> None:
         self.x[idx] = other.x
+
+
+class _Position(_Pose6):
+    """State: position p [T,3] at a fixed rotation R (not solved); update dp."""
+
+    dof = 3
+
+    def tags_soa(self, tags_b: Tensor) -> tuple[Tensor, Tensor]:
+        q, J = super().tags_soa(tags_b)
+        return q, J[:, :3]
+
+    def curvature_soa(self, tags_b: Tensor, gq: Tensor) -> Tensor:
+        return gq.new_zeros(gq.shape[1], 3, 3)  # q is linear in p
+
+    def step(self, dx: Tensor, accept: Tensor) -> _Position:
+        return _Position(torch.where(accept[:, None], self.p + dx, self.p), self.R)
+
+
+class _PositionPlanar(_PosePlanar):
+    """State: x, y [T,2] at a known height and a fixed yaw (not solved); update dx, dy."""
+
+    dof = 2
+
+    def tags_soa(self, tags_b: Tensor) -> tuple[Tensor, Tensor]:
+        q, J = super().tags_soa(tags_b)
+        return q, J[:, :2]
+
+    def curvature_soa(self, tags_b: Tensor, gq: Tensor) -> Tensor:
+        return gq.new_zeros(gq.shape[1], 2, 2)
+
+    def step(self, dx: Tensor, accept: Tensor) -> _PositionPlanar:
+        xy = torch.where(accept[:, None], self.x[:, :2] + dx, self.x[:, :2])
+        return _PositionPlanar(torch.cat([xy, self.x[:, 2:]], dim=-1), self.height)
+
+
+def rotation_observable(tags_b, planar: bool, tol: float | None = None) -> bool:
+    """Whether ranges from the tags ``tags_b`` [M, 3] (lever arms in B) can fix the rotation.
+
+    6-DoF: the tags must not all lie within ``tol`` of one line (one or two tags never fix it);
+    planar (yaw only): their horizontal positions must not all lie within ``tol`` of one point.
+    """
+    tol = TAG_LINE_TOL if tol is None else tol
+    t = np.asarray(tags_b, dtype=np.float64).reshape(-1, 3)
+    if planar:
+        xy = t[:, :2] - t[:, :2].mean(0)
+        return bool(len(t) >= 2 and np.linalg.norm(xy, axis=1).max() >= tol)
+    if len(t) < 3:
+        return False
+    c = t - t.mean(0)
+    axis = np.linalg.svd(c, full_matrices=False)[2][0]
+    off_line = c - np.outer(c @ axis, axis)
+    return bool(np.linalg.norm(off_line, axis=1).max() >= tol)
 
 
 def _skew(v: Tensor) -> Tensor:
@@ -497,7 +558,7 @@ def _linear_tag_positions_3d(ranges, mask, anchors, side):
     return q_f @ R.T + center, usable
 
 
-def _initial_state(ranges, mask, anchors, tags_b, planar, height, init, side):
+def _initial_state(ranges, mask, anchors, tags_b, planar, height, init, side, rotation=True):
     T = ranges.shape[0]
     dtype = ranges.dtype
     centroid = anchors.mean(0)
@@ -511,7 +572,9 @@ def _initial_state(ranges, mask, anchors, tags_b, planar, height, init, side):
         td = tags_b[None, :, :2] - t_c[:, None]
         cross = (w * (td[..., 0] * qd[..., 1] - td[..., 1] * qd[..., 0])).sum(-1)
         dot = (w * (td * qd).sum(-1)).sum(-1)
-        yaw = torch.where(w.sum(-1) >= 2, torch.atan2(cross, dot), torch.zeros_like(cross))
+        yaw = torch.where(
+            (w.sum(-1) >= 2) & rotation, torch.atan2(cross, dot), torch.zeros_like(cross)
+        )
         c, s = torch.cos(yaw), torch.sin(yaw)
         rot_tc = torch.stack([c * t_c[:, 0] - s * t_c[:, 1], s * t_c[:, 0] + c * t_c[:, 1]], -1)
         xy = q_c - rot_tc
@@ -522,7 +585,7 @@ def _initial_state(ranges, mask, anchors, tags_b, planar, height, init, side):
             init_yaw = 2 * torch.atan2(init[:, 5], init[:, 6])
             given = torch.cat([init[:, :2], init_yaw[:, None]], dim=-1)
             x0 = torch.where(torch.isfinite(given).all(-1, keepdim=True), given, x0)
-        return _PosePlanar(x0, height)
+        return (_PosePlanar if rotation else _PositionPlanar)(x0, height)
     q, usable = _linear_tag_positions_3d(ranges, mask, anchors, side)
     w = usable.to(dtype)
     n_tags = w.sum(-1)
@@ -530,7 +593,7 @@ def _initial_state(ranges, mask, anchors, tags_b, planar, height, init, side):
         tags_b.expand(T, -1, -1), q, weights=w + 1e-12 * (n_tags[:, None] == 0)
     )
     eye = torch.eye(3, dtype=dtype).expand(T, 3, 3)
-    R = torch.where((n_tags >= 3)[:, None, None], R, eye)
+    R = torch.where(((n_tags >= 3) & rotation)[:, None, None], R, eye)
     # With fewer than 3 tags the rotation is unknown: keep identity, put the body on the tags.
     q_mean = (w[..., None] * q).sum(1) / n_tags.clamp_min(1)[:, None]
     p_few = (
@@ -538,13 +601,13 @@ def _initial_state(ranges, mask, anchors, tags_b, planar, height, init, side):
         - torch.einsum("tij,mj->ti", R, (w[..., None] * tags_b).sum(1))
         / n_tags.clamp_min(1)[:, None]
     )
-    p = torch.where((n_tags >= 3)[:, None], p, p_few)
+    p = torch.where(((n_tags >= 3) & rotation)[:, None], p, p_few)
     p = torch.where((n_tags > 0)[:, None], p, centroid.expand(T, 3))
     if init is not None:
         ok = torch.isfinite(init).all(-1)
         p = torch.where(ok[:, None], init[:, :3], p)
         R = torch.where(ok[:, None, None], roma.unitquat_to_rotmat(init[:, 3:7]), R)
-    return _Pose6(p, R)
+    return (_Pose6 if rotation else _Position)(p, R)
 
 
 # ------------------------------------------------------------------------------ solver
@@ -568,6 +631,7 @@ def solve_poses(
     max_residual: float = 1.0,
     min_anchors: int = 0,
     side: float | None = None,
+    rotation: bool | None = None,
     mirror_threshold: float = MIRROR_THRESHOLD,
     mirror_tol: float = MIRROR_TOL,
     dtype: torch.dtype = torch.float64,
@@ -600,6 +664,8 @@ def solve_poses(
             solved from both sides; when the ranges fit both mirror images equally well (see
             `resolve_mirror`) ``side`` picks one, and without it the frame is flagged
             ``mirror_ambiguous``.
+        rotation: solve the rotation (True) or the position alone at the initial rotation
+            (False); None: wherever the tags can fix it (`rotation_observable`).
         mirror_threshold: the cost gap (in units of the residual variance) that makes one
             mirror image clearly better: 10.83 is chi-square(1) at 0.999.
         mirror_tol: mirror solutions whose tags lie closer than this (m) are one solution.
@@ -628,8 +694,12 @@ def solve_poses(
     def solve_from(state):
         return _levenberg_marquardt(problem_at(state), state, max_iters, tol, step_tol)
 
+    if rotation is None:
+        rotation = rotation_observable(tags_b.numpy(), planar)
     first_side = -1.0 if side is None else float(side)
-    state = _initial_state(ranges, mask, anchors, tags_b, planar, height, init, first_side)
+    state = _initial_state(
+        ranges, mask, anchors, tags_b, planar, height, init, first_side, bool(rotation)
+    )
     P = state.dof
     state, cost_out, it = solve_from(state)
     ssr = _range_ssr(state, tags_b, anchors, ranges, w_mask)
@@ -665,7 +735,7 @@ def solve_poses(
     status[~(dop <= max_dop)] = STATUS_DEGENERATE
     status[n_ranges < P] = STATUS_TOO_FEW
     status[mask.any(1).sum(-1) < min_anchors] = STATUS_TOO_FEW
-    return LSResult(state.poses(), status, n_ranges, cost_out, dop, it)
+    return LSResult(state.poses(), status, n_ranges, cost_out, dop, it, bool(rotation))
 
 
 def _levenberg_marquardt(problem, state, max_iters: int, tol: float, step_tol: float):
@@ -724,8 +794,8 @@ def _mirror_image(state: _Pose6, tags_b: Tensor, center: Tensor, normal: Tensor)
     n = normal[:, None, None]
     q_m = (q - 2 * ((q - center[:, None, None]) * n).sum(0) * n).permute(1, 2, 0)  # [T,M,3]
     p = state.p - 2 * ((state.p - center) @ normal)[:, None] * normal
-    if len(tags_b) < 3:  # no rotation to fit: reflect the position, keep the rotation
-        return _Pose6(p, state.R.clone())
+    if len(tags_b) < 3 or state.dof == 3:  # no rotation to fit: reflect the position only
+        return type(state)(p, state.R.clone())
     R, p = roma.rigid_points_registration(tags_b.expand(len(q_m), -1, -1), q_m)
     return _Pose6(p, R)
 
@@ -741,7 +811,7 @@ def _dop(state, tags_b: Tensor, anchors: Tensor, w_mask: Tensor) -> Tensor:
     q, Jq = state.tags_soa(tags_b)
     r, dr_dq = _residuals(q, anchors, torch.zeros_like(w_mask), "range")
     H, _ = _assemble_soa(Jq, *_tag_blocks(dr_dq, r, w_mask))
-    n_pos = 3 if state.dof == 6 else 2
+    n_pos = state.pos_dof
     # Equilibrate before the Cholesky test so that the threshold is scale-free.
     s = H.diagonal(dim1=-2, dim2=-1).clamp_min(1e-30).rsqrt()
     Hs = H * s[:, :, None] * s[:, None, :]

@@ -32,9 +32,11 @@ class CombinedLoss(nn.Module):
         n_center: Tensor,
         n_rot: Tensor,
         valid: Tensor | None = None,
+        rot_valid: Tensor | None = None,
     ) -> dict[str, Tensor]:
         """Args: model outputs [B,K,...], ground truth in W [B,K,3] / [B,K,3,3], the steps'
-        nominal frames, and an optional [B,K] mask of steps that count."""
+        nominal frames, an optional [B,K] mask of steps that count, and an optional [B] mask
+        of windows whose rotation counts (False: nothing observes it, e.g. one tag, no IMU)."""
         gt_p_n = ((gt_p_w - n_center).unsqueeze(-2) @ n_rot).squeeze(-2)
         gt_R_n = n_rot.transpose(-1, -2) @ gt_R_w
         w = torch.ones(gt_p_w.shape[:2], dtype=gt_p_w.dtype, device=gt_p_w.device)
@@ -50,6 +52,8 @@ class CombinedLoss(nn.Module):
             d_gt = gt_p_w[:, 1:] - gt_p_w[:, :-1]
             wr = w[:, 1:] * w[:, :-1]
         l_rel = (((d_hat - d_gt) ** 2).sum(-1) * wr).sum() / wr.sum().clamp_min(1)
-        l_rot = (((out["R_n"] - gt_R_n) ** 2).sum((-1, -2)) / 2 * w).sum() / w.sum().clamp_min(1)
+        w_rot = w if rot_valid is None else w * rot_valid.to(w.dtype)[:, None]
+        l_rot = (((out["R_n"] - gt_R_n) ** 2).sum((-1, -2)) / 2 * w_rot).sum()
+        l_rot = l_rot / w_rot.sum().clamp_min(1)
         total = l_abs + self.lambda_rel * l_rel + self.rot_weight * l_rot
         return {"loss": total, "abs": l_abs, "rel": l_rel, "rot": l_rot}

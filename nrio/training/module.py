@@ -210,7 +210,16 @@ class NRIOModule(L.LightningModule):
             out = self.model.rollout(batch, state, self.tbptt, step=self.training_step_fn())
         else:
             out = self.model.rollout(batch, state)
-        losses = self.loss(out, batch["gt_p_w"], batch["gt_R_w"], batch["n_center"], batch["n_rot"])
+        # The rotation is trained where the tags fix it or an IMU integrates it.
+        rot_valid = None if self.model.uses_imu else batch.get("rot_observed")
+        losses = self.loss(
+            out,
+            batch["gt_p_w"],
+            batch["gt_R_w"],
+            batch["n_center"],
+            batch["n_rot"],
+            rot_valid=rot_valid,
+        )
         return out, losses
 
     # ------------------------------------------------------------------------ steps

@@ -167,10 +167,17 @@ class ModelMethod:
     def estimate_many(self, seqs: list[Sequence]) -> list[Trajectory]:
         """All sequences in one batched online pass (`run_online_many`)."""
         preps = [prepare_sequence(s, self.uls, range_bias=self.range_bias) for s in seqs]
+        # The rotation is an estimate where an IMU integrates it or the tags fix it.
         return [
-            Trajectory(s.t, poses, valid)
-            for s, (poses, valid) in zip(
+            Trajectory(
+                s.t,
+                poses,
+                valid,
+                rot_valid=np.full(len(s.t), self.model.uses_imu or bool(p["rot_observed"])),
+            )
+            for s, p, (poses, valid) in zip(
                 seqs,
+                preps,
                 run_online_many(self.model, preps, start_yaw_deg=self.start_yaw_deg),
                 strict=True,
             )

@@ -10,7 +10,7 @@ from torch import Tensor
 from nrio.data.sequence import Sequence
 from nrio.geometry.nominal import nominal_frames
 from nrio.lsq.bias import PairBias
-from nrio.lsq.uls import solve_poses, solve_sequence
+from nrio.lsq.uls import rotation_observable, solve_poses, solve_sequence
 
 STEP_KEYS = (
     "n_center",
@@ -39,7 +39,16 @@ def imu_slots_used(imu_mask: Tensor) -> int:
     return max(int(imu_mask.sum(-1).max()), 1) if imu_mask.numel() else 1
 
 
-STATIC_KEYS = ("anchors_w", "tags_b", "tag_valid", "planar", "height", "side", "num_anchors")
+STATIC_KEYS = (
+    "anchors_w",
+    "tags_b",
+    "tag_valid",
+    "planar",
+    "height",
+    "side",
+    "num_anchors",
+    "rot_observed",
+)
 
 
 def prepare_sequence(
@@ -78,6 +87,8 @@ def prepare_sequence(
         "height": torch.tensor(float(seq.meta.height or 0.0)),
         "side": torch.tensor(float(seq.meta.side or 0.0)),  # ULS's side prior (0: none)
         "num_anchors": torch.tensor(seq.num_anchors),  # before a batch pads the anchors
+        # whether the tags can fix the rotation (one tag or tags on a line cannot)
+        "rot_observed": torch.tensor(rotation_observable(seq.tags_b, seq.meta.planar)),
     }
     out["step_dt"] = torch.from_numpy(step_durations(seq.t))
     if seq.has_imu:

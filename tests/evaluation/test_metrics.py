@@ -106,3 +106,69 @@ def test_runner_keys_and_files(tmp_path):
     assert json.loads((tmp_path / "m.json").read_text()) == metrics
     with pytest.raises(ValueError):
         write_json(tmp_path / "nan.json", {"x": float("nan")})
+
+
+class _Fixed:
+    """A method that returns given poses and validity."""
+
+    needs_training = False
+
+    def __init__(self, name, poses, valid, rot_valid=None):
+        self.name, self.poses, self.valid, self.rot_valid = name, poses, valid, rot_valid
+
+    def estimate(self, seq):
+        n = len(seq)
+        rot = None if self.rot_valid is None else self.rot_valid[:n]
+        return Trajectory(seq.t, self.poses[:n], self.valid[:n], rot_valid=rot)
+
+
+def test_frames_outside_ground_truth_are_counted_not_scored(tmp_path):
+    import dataclasses
+
+    seq = make_sequence(T=30)
+    est = seq.gt.copy()
+    est[:5, 0] += 100.0  # wrong where no ground truth will be: must not count
+    est[5:, 0] += 0.1
+    partial = dataclasses.replace(seq, gt_t=seq.gt_t[5:], gt=seq.gt[5:])
+    m, _ = evaluate_method(
+        _Fixed("fx", est, np.ones(30, bool)), {"test": [partial]}, out_dir=tmp_path, warmup=False
+    )
+    assert m["fx/test/ape_xy_rmse"] == pytest.approx(0.1)
+    assert m["fx/test/num_frames"] == 25
+    assert m["fx/test/frames_outside_gt"] == 5
+    assert m[f"fx/test/{seq.name}/frames_outside_gt"] == 5
+    base = tmp_path / "trajectories" / "fx" / "test"
+    assert len(read_tum(base / f"{seq.name}.tum")[0]) == 30  # every estimate is written
+    assert len(read_tum(base / f"{seq.name}.gt.tum")[0]) == 25
+
+
+def test_rotation_scored_only_where_estimated():
+    seq = make_sequence(T=10)
+    est = seq.gt.copy()
+    est[:, 3:] = [0, 0, 0, 1.0]  # a placeholder rotation, far off the truth
+    m, _ = evaluate_method(
+        _Fixed("none", est, np.ones(10, bool), np.zeros(10, bool)), {"t": [seq]}, warmup=False
+    )
+    assert "none/t/ape_rot_deg_rmse" not in m and m["none/t/rot_fraction"] == 0.0
+    rot = np.arange(10) < 4
+    m, _ = evaluate_method(_Fixed("half", seq.gt, np.ones(10, bool), rot), {"t": [seq]})
+    assert m["half/t/ape_rot_deg_rmse"] == pytest.approx(0.0, abs=1e-6)
+    assert m["half/t/rot_fraction"] == pytest.approx(0.4)
+    m, _ = evaluate_method(_Fixed("all", seq.gt, np.ones(10, bool)), {"t": [seq]})
+    assert "all/t/rot_fraction" not in m and "all/t/ape_rot_deg_rmse" in m
+
+
+def test_split_mostly_unestimated_is_flagged(caplog, capsys):
+    from nrio.evaluation.report import print_table
+
+    seq = make_sequence(T=10)
+    valid = np.arange(10) < 4
+    with caplog.at_level("WARNING", logger="nrio.evaluation"):
+        m, _ = evaluate_method(_Fixed("few", seq.gt, valid), {"test": [seq]}, warmup=False)
+    assert m["few/test/low_valid"] == 1
+    assert any("estimated only 40.0 %" in r.getMessage() for r in caplog.records)
+    m2, _ = evaluate_method(_Fixed("most", seq.gt, np.arange(10) < 5), {"test": [seq]})
+    assert "most/test/low_valid" not in m2
+    print_table({**m, **m2}, ["few", "most"], ["test"])
+    out = capsys.readouterr().out
+    assert "40.0% (!)" in out and "50.0% (!)" not in out

@@ -260,11 +260,29 @@ def test_no_ground_truth_is_fine_for_prediction_an_error_for_training(tmp_path):
         dm.setup()
 
 
-def test_ground_truth_not_covering_the_steps(seq_dir):
+def test_ground_truth_not_covering_every_step(seq_dir):
     p = seq_dir / "groundtruth.csv"
     _write(p, _lines(p)[:-3])  # the last steps have no ground truth around them
+    seq, report = read_sequence_report(seq_dir, cache=False)
+    assert report.steps_outside_gt == 3
+    assert "3 range step(s) outside the ground truth's span" in report.summary()
+    assert seq.gt_covered().sum() == seq.num_steps - 3
+    inner = seq.within_gt()
+    assert inner.num_steps == seq.num_steps - 3 and inner.name == seq.name
+
+
+def test_ground_truth_without_overlap_is_an_error_in_plain_numbers(seq_dir):
+    p = seq_dir / "groundtruth.csv"
+    lines = _lines(p)
+    shifted = [lines[0]] + [
+        ",".join([f"{float(r.split(',')[0]) + 1734501485.5:.6f}", *r.split(",")[1:]])
+        for r in lines[1:]
+    ]
+    _write(p, shifted)
     e = _error(seq_dir)
-    assert e.path == str(p) and "outside" in str(e) and "3 range step(s)" in str(e)
+    assert e.path == str(p) and "no range step lies inside it" in str(e)
+    assert "gt_time_offset" in str(e) and "np.float64" not in str(e)
+    assert "[1734501485.500, " in str(e)
 
 
 def test_empty_directory_and_empty_sequence(tmp_path):

@@ -96,7 +96,7 @@ def _model_metrics(metrics: dict) -> dict:
     return {
         k: v
         for k, v in metrics.items()
-        if k.startswith("ulsg/") and not k.endswith(("wall_s", "frames_per_s"))
+        if k.startswith("ulsg/") and not k.endswith(("wall_s", "total_s", "frames_per_s"))
     }
 
 
