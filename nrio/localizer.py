@@ -12,6 +12,18 @@ samples since the previous step, then one `RangingOdometry.step`. The same input
 poses as `run_online` (tested). Until ULS first solves a frame there is no estimate to start
 from: `step` returns the ULS pose and `valid` is False.
 
+Asynchronous ranges (a radio that ranges one anchor at a time): with ``resample_hz`` (taken
+from the checkpoint of a model trained with ``data.resample_hz``) feed each range, or any
+ranges that share a timestamp, to ``add`` as they arrive; it assembles steps at that rate the
+way the offline pipeline does (`nrio.data.steps`: each pair's latest range at most
+``resample_max_age_s`` old) and returns the pose of every step completed::
+
+    loc = Localizer.from_checkpoint(ckpt, anchors_w, tags_b)       # resample_hz from it
+    for t, ranges, mask, imu_t, imu in stream:     # in time order; either part may be empty
+        for t_step, pose in loc.add(t, ranges, mask, imu_t=imu_t, imu=imu):
+            ...
+    for t_step, pose in loc.flush(): ...           # the steps up to the last input
+
 A model trained with ``range_bias`` (ranges corrected per tag-anchor pair) needs the ids of the
 tags and anchors, in the order of ``tags_b`` / ``anchors_w``, to look its biases up:
 ``Localizer.from_checkpoint(ckpt, anchors_w, tags_b, tag_ids, anchor_ids)``; with
@@ -25,6 +37,7 @@ frame its per-call torch overhead was most of a step (``uls_solver="torch"`` kee
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import numpy as np
@@ -33,6 +46,8 @@ import torch
 from hydra.utils import instantiate
 
 from nrio.data.sequence import Meta
+from nrio.data.steps import RangeHold
+from nrio.data.steps import check_options as check_step_options
 from nrio.geometry.nominal import NominalFrameTracker, anchor_plane
 from nrio.lsq.bias import PairBias
 from nrio.lsq.frame import FrameSolver, _matrix_to_quat, _quat_to_matrix
@@ -90,6 +105,8 @@ class Localizer:
         range_bias: [M, A] bias (m) removed from every range before the model reads it, for a
             model trained with ``range_bias`` (`from_checkpoint` builds it from the
             checkpoint's table and the tag and anchor ids).
+        resample_hz, resample_max_age_s: the step assembly of ``add`` (`nrio.data.steps`;
+            `from_checkpoint` takes the training run's ``data.resample_hz``).
     """
 
     def __init__(
@@ -105,6 +122,8 @@ class Localizer:
         max_imu_gap: float = 0.1,
         uls_solver: str = "frame",
         range_bias: np.ndarray | None = None,
+        resample_hz: float | None = None,
+        resample_max_age_s: float = 0.25,
     ):
         self.model = model.eval()
         self.anchors_w = np.asarray(anchors_w, dtype=np.float64)
@@ -141,6 +160,9 @@ class Localizer:
         )
         if uls_solver == "frame":
             self._frame = _FrameULS(self.anchors_w, self.tags_b, self.planar, height, self.uls)
+        if resample_hz is not None:
+            check_step_options(resample_hz, resample_max_age_s)
+        self.resample_hz, self.resample_max_age_s = resample_hz, float(resample_max_age_s)
         self.reset()
 
     @classmethod
@@ -152,6 +174,8 @@ class Localizer:
         per-pair biases (and anchor offsets, ``installation``) are looked up by them."""
         model, info = load_model(path)
         kw.setdefault("uls", info.get("prior_uls") or {})
+        for key, value in (info.get("steps") or {}).items():  # the training's step assembly
+            kw.setdefault(key, value)
         bias = PairBias.from_records(info.get("range_bias"))
         if bias is not None and "range_bias" not in kw:
             if tag_ids is None or anchor_ids is None:
@@ -173,6 +197,70 @@ class Localizer:
         self._t_prev: float | None = None
         self._imu_t_prev: float | None = None
         self._tracker = NominalFrameTracker(self.anchors_w)
+        shape = (len(self.tags_b), len(self.anchors_w))
+        self._hold = RangeHold(*shape, self.resample_max_age_s)
+        self._next_step: float | None = None  # the next step time of ``add``
+        self._last_t: float | None = None
+        self._imu_t: list[float] = []
+        self._imu: list[np.ndarray] = []
+
+    # ------------------------------------------------------------- asynchronous input
+    def add(
+        self,
+        t: float,
+        ranges: np.ndarray | None = None,
+        mask: np.ndarray | None = None,
+        imu_t: np.ndarray | None = None,
+        imu: np.ndarray | None = None,
+    ) -> list[tuple[float, np.ndarray]]:
+        """Input as it arrives, in time order: ranges [M, A] measured at ``t`` (mask: which;
+        default finite positive ones) and/or IMU samples. Returns (step time, pose) of each
+        step before ``t``, which no later input can change (the step assembly of
+        `nrio.data.steps`, at ``resample_hz``)."""
+        if self.resample_hz is None:
+            raise ValueError(
+                "Localizer.add assembles steps from asynchronous ranges: give resample_hz "
+                "(or a checkpoint trained with data.resample_hz); step() takes whole steps"
+            )
+        t = float(t)
+        if self._last_t is not None and t < self._last_t:
+            raise ValueError(
+                f"Localizer.add: t={t:.6f} is before the last input ({self._last_t:.6f})"
+            )
+        if imu_t is not None and len(imu_t):
+            self._imu_t.extend(np.asarray(imu_t, np.float64).reshape(-1).tolist())
+            self._imu.extend(np.asarray(imu, np.float64).reshape(-1, 6))
+        out = self._steps_before(t, inclusive=False)
+        if ranges is not None:
+            ranges = np.asarray(ranges, dtype=np.float64)
+            if mask is None:
+                mask = np.isfinite(ranges) & (ranges > 0)
+            self._hold.add(t, ranges, mask)
+            if self._next_step is None:
+                self._next_step = math.ceil(t * self.resample_hz - 1e-9) / self.resample_hz
+        self._last_t = t
+        return out
+
+    def flush(self) -> list[tuple[float, np.ndarray]]:
+        """The steps up to the last input's time (at the end of a stream)."""
+        if self._last_t is None:
+            return []
+        return self._steps_before(self._last_t, inclusive=True)
+
+    def _steps_before(self, t: float, inclusive: bool) -> list[tuple[float, np.ndarray]]:
+        out = []
+        hz = self.resample_hz
+        while self._next_step is not None and (
+            self._next_step < t - 1e-9 or (inclusive and self._next_step <= t + 1e-9)
+        ):
+            s = self._next_step
+            ranges, mask = self._hold.step(s)
+            n = int(np.searchsorted(np.asarray(self._imu_t), s, side="right"))
+            imu_t, imu = np.asarray(self._imu_t[:n]), np.asarray(self._imu[:n]).reshape(-1, 6)
+            del self._imu_t[:n], self._imu[:n]
+            out.append((s, self.step(s, ranges, mask, imu_t=imu_t, imu=imu)))
+            self._next_step = round(s * hz + 1) / hz
+        return out
 
     # ------------------------------------------------------------------------ one step
     @torch.inference_mode()

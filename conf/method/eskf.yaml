@@ -34,6 +34,7 @@ init:
 reinit_after: 2.0         # s with every range rejected (lock-out): restart from ULS
 min_ranges_lockout: 4     # ranges a step needs to count towards a lock-out
 planar_sigma: 0.01        # m, known-height pseudo-measurement of planar sequences
+uls_hold_s: 0.25          # s: asynchronous ranges: ULS starts from each pair's latest range this old at most
 uls:                      # the ULS solver that initialises (nrio.baselines.uls.ULS options)
   residual: range
   max_dop: 100.0

@@ -46,6 +46,7 @@ from scipy.stats import chi2
 
 from nrio.baselines.uls import ULS
 from nrio.data.sequence import Sequence
+from nrio.data.steps import ASYNC_FILL, assemble_steps, step_fill
 from nrio.data.trajectory import Trajectory
 from nrio.geometry.poses import tag_positions_w
 from nrio.lsq.bias import PairBias
@@ -492,6 +493,10 @@ class ESKF:
         min_ranges_lockout: ranges a step needs for its rejection to count towards a lock-out.
         planar_sigma: m, std of the known-height pseudo-measurement of planar sequences.
         uls: options of the ULS solver used to initialise (``nrio.baselines.uls.ULS``).
+        uls_hold_s: asynchronous ranges (steps that hold a few of the pairs in range, a radio
+            that ranges one anchor at a time): the ULS start and restarts solve, at each step,
+            every pair's latest range at most this old (`nrio.data.steps.assemble_steps`);
+            the filter itself fuses each range at its own step.
         pair_bias: ``mean`` / ``median``: remove a constant bias per tag-anchor pair fitted on
             the training split (`nrio.lsq.bias.PairBias`, as ULS-calib) from every range, the
             ULS start included, before the noise is learned or the filter runs;
@@ -517,6 +522,7 @@ class ESKF:
         min_ranges_lockout: int = 4,
         planar_sigma: float = 0.01,
         uls: dict | None = None,
+        uls_hold_s: float = 0.25,
         pair_bias: str | None = None,
     ):
         if range_noise not in RANGE_NOISE:
@@ -537,6 +543,9 @@ class ESKF:
         self.min_ranges_lockout = int(min_ranges_lockout)
         self.planar_sigma = float(planar_sigma)
         self.uls = ULS(name="uls", **dict(uls or {"residual": "range"}))
+        if not uls_hold_s > 0:
+            raise ValueError(f"eskf: uls_hold_s must be > 0, not {uls_hold_s!r}")
+        self.uls_hold_s = float(uls_hold_s)
         self.pair_bias = PairBias(pair_bias) if pair_bias else None
         self.fitted = range_noise == "config" and self.pair_bias is None
 
@@ -561,6 +570,13 @@ class ESKF:
             g = float((seq.meta.extra.get("sim") or {}).get("gravity", g))
         return ErrorStateKF(self.imu, g, self.gate_prob, self.huber, self.update)
 
+    def uls_input(self, seq: Sequence) -> Sequence:
+        """The steps ULS starts the filter from: the sequence's own, or for asynchronous ranges
+        each pair's latest range at each step (at most ``uls_hold_s`` old)."""
+        if step_fill(seq.t, seq.mask) >= ASYNC_FILL:
+            return seq
+        return assemble_steps(seq, seq.t, self.uls_hold_s)
+
     # ------------------------------------------------------------------------ estimate
     def estimate(self, seq: Sequence) -> Trajectory:
         if not self.fitted:
@@ -568,7 +584,7 @@ class ESKF:
         if self.pair_bias is not None:
             seq = self.pair_bias.corrected(seq)
         prep = prepare(seq)  # raises ValueError without IMU
-        uls = self.uls.estimate(seq)
+        uls = self.uls.estimate(self.uls_input(seq))
         T = len(seq.t)
         kf = self.make_filter(seq)
         poses = uls.poses.copy()
@@ -582,7 +598,7 @@ class ESKF:
         k0 = initial_window(seq.t, uls.valid, self.init.window, self.init.min_frames)
         if k0 is None:
             log.warning("eskf: %s: never enough ULS solutions to start; ULS throughout", seq.name)
-            return Trajectory(seq.t, poses, valid, {"status": status})
+            return Trajectory(seq.t, poses, valid, {"status": status}, rot_valid=uls.rot_valid)
         self._initialise(kf, seq, prep, uls, k0)
         planar = seq.meta.planar and seq.meta.height is not None
         h_row = np.array([[0.0, 0.0, 1.0, 0.0, 0.0, 0.0]])
@@ -655,7 +671,8 @@ class ESKF:
             "nis": nis,
             "cov_pose": cov,  # [T, 6, 6] covariance of (p, theta in W); 0 where status is ULS
         }
-        return Trajectory(seq.t, poses, valid, info)
+        # the filter integrates the gyroscope: a rotation wherever it runs
+        return Trajectory(seq.t, poses, valid, info, rot_valid=on | uls.rot_valid)
 
     # -------------------------------------------------------------------- initialisation
     def _initialise(self, kf: ErrorStateKF, seq: Sequence, prep: Prepared, uls, k1: int) -> None:

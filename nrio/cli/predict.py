@@ -12,7 +12,7 @@ import logging
 from pathlib import Path
 
 import torch
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig, OmegaConf, open_dict
 
 from nrio.cli._hydra import hydra_entry
 from nrio.data.errors import DataFormatError
@@ -39,6 +39,16 @@ def run(cfg: DictConfig, out_dir: Path) -> dict[str, float]:
     splits = [s for s in cfg.splits if cfg.data.get(s)]
     if not splits:
         raise ValueError(f"nothing to predict: data.{'/'.join(cfg.splits)} is empty")
+    steps = info.get("steps") or {}
+    if cfg.data.get("resample_hz") is None and steps.get("resample_hz") is not None:
+        with open_dict(cfg):  # assemble steps as the model was trained to read them
+            cfg.data.resample_hz = steps["resample_hz"]
+            cfg.data.resample_max_age_s = steps["resample_max_age_s"]
+        log.info(
+            "data.resample_hz=%g, data.resample_max_age_s=%g: the checkpoint's step assembly",
+            cfg.data.resample_hz,
+            cfg.data.resample_max_age_s,
+        )
     data = load_splits(cfg.data, tuple(splits))
     method = ModelMethod.from_checkpoint_info(model, info)
     metrics, trajectories = evaluate_method(

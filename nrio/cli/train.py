@@ -140,6 +140,11 @@ def run(cfg: DictConfig, run_dir: Path) -> dict[str, float]:
     # the fitted pair biases (and anchor offsets) travel with the checkpoints (nrio-predict,
     # Localizer)
     module.config["range_bias"] = dm.range_bias.to_records() if dm.range_bias else None
+    if cfg.data.get("resample_hz") is not None:  # the step assembly travels with the model too
+        module.config["steps"] = {
+            "resample_hz": float(cfg.data.resample_hz),
+            "resample_max_age_s": float(cfg.data.resample_max_age_s),
+        }
     for anchor, offset in sorted(dm.range_bias.anchor_offset.items() if dm.range_bias else []):
         log.info("range_bias: anchor %s moved by %s m from its survey", anchor, offset.round(4))
     if module.model.uses_height_prior:  # the train flights' heights, carried in the state dict

@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 from scipy.spatial.transform import Rotation
 
 from nrio.data.sequence import Meta, Sequence
-from nrio.geometry.poses import tag_positions_w, yaw_to_quat
+from nrio.geometry.poses import interpolate_poses, tag_positions_w, yaw_to_quat
 
 ANCHORS_BOX = np.array(
     [[-4, -3, 0.2], [4, -3, 2.5], [4, 3, 0.3], [-4, 3, 2.4], [0, -3.5, 1.2], [0, 3.5, 1.8]],
@@ -96,3 +98,19 @@ def tiny_dataset_overrides(root, names: tuple[str, str, str] = ("a", "b", "c")) 
         f"data.val=[{val}]",
         f"data.test=[{test}]",
     ]
+
+
+def round_robin(seq: Sequence, per_anchor_hz: float = 10.0) -> Sequence:
+    """``seq``'s motion as a radio that ranges one anchor at a time would measure it: anchors
+    in turn, ``per_anchor_hz`` ranges a second each, every range exact at its own time (one
+    range per step; all tags of a poll at once). IMU and ground truth are kept."""
+    A = seq.num_anchors
+    t = np.arange(seq.t[0], seq.t[-1], 1.0 / (per_anchor_hz * A))
+    tags_w = tag_positions_w(interpolate_poses(seq.gt_t, seq.gt, t), seq.tags_b)  # [T, M, 3]
+    j = np.arange(len(t)) % A
+    k = np.arange(len(t))
+    ranges = np.zeros((len(t), seq.num_tags, A))
+    mask = np.zeros(ranges.shape, dtype=bool)
+    ranges[k, :, j] = np.linalg.norm(tags_w - seq.anchors_w[j][:, None], axis=-1)
+    mask[k, :, j] = True
+    return dataclasses.replace(seq, t=t, ranges=ranges, mask=mask)

@@ -11,24 +11,8 @@ from nrio.baselines.uls import ULS
 from nrio.data.folder import read_split, write_sequence
 from nrio.data.splits import load_splits
 from nrio.data.steps import RangeHold, assemble_steps, resample, step_fill, step_times
-from nrio.data.synthetic import make_sequence
+from nrio.data.synthetic import make_sequence, round_robin
 from nrio.evaluation.runner import evaluate_method
-from nrio.geometry.poses import interpolate_poses, tag_positions_w
-
-
-def round_robin(seq, per_anchor_hz: float = 10.0):
-    """``seq``'s motion ranged one anchor at a time, in turn, each range exact at its own time
-    (``per_anchor_hz`` ranges a second per anchor)."""
-    A = seq.num_anchors
-    t = np.arange(0.0, seq.t[-1], 1.0 / (per_anchor_hz * A))
-    tags_w = tag_positions_w(interpolate_poses(seq.gt_t, seq.gt, t), seq.tags_b)  # [T, M, 3]
-    j = np.arange(len(t)) % A
-    ranges = np.zeros((len(t), seq.num_tags, A))
-    mask = np.zeros(ranges.shape, dtype=bool)
-    k = np.arange(len(t))
-    ranges[k, :, j] = np.linalg.norm(tags_w - seq.anchors_w[j][:, None], axis=-1)
-    mask[k, :, j] = True
-    return dataclasses.replace(seq, t=t, ranges=ranges, mask=mask)
 
 
 def test_step_times_on_the_grid():

@@ -16,7 +16,8 @@ from nrio.cli import predict, train
 from nrio.config import config_dir
 from nrio.config_schema import ConfigError
 from nrio.data.folder import read_sequence, write_sequence
-from nrio.data.synthetic import make_sequence
+from nrio.data.steps import resample
+from nrio.data.synthetic import make_sequence, round_robin
 from nrio.localizer import Localizer, load_model
 from nrio.training.online import run_online
 from nrio.training.prepare import prepare_sequence, step_durations
@@ -98,6 +99,46 @@ def stream(loc: Localizer, seq) -> np.ndarray:
         ranges = np.where(seq.mask[k], seq.ranges[k], np.nan)
         poses.append(loc.step(t, ranges, imu_t=seq.imu_t[sel], imu=seq.imu[sel]))
     return np.array(poses)
+
+
+def test_localizer_assembles_asynchronous_ranges_as_the_offline_pass(trained):
+    """One range at a time (round-robin polling): ``add`` gives the poses of the offline pass
+    over the sequence resampled at the same rate."""
+    root, ckpt = trained
+    raw = round_robin(read_sequence(root / "c"), per_anchor_hz=10.0)
+    # from the second poll on: the first step (t = 0.1 s) then holds every anchor, so that
+    # both passes start from the ULS pose of their first step
+    raw = raw.time_slice(1, len(raw))
+    steps = resample(raw, hz=10.0, max_age_s=0.15)
+    assert steps.mask[0].all()
+    model, info = load_model(ckpt)
+    offline, _ = run_online(model, prepare_sequence(steps, info["prior_uls"]))
+    loc = Localizer.from_checkpoint(
+        ckpt,
+        raw.anchors_w,
+        raw.tags_b,
+        first_step_dt=step_durations(steps.t)[0],
+        resample_hz=10.0,
+        resample_max_age_s=0.15,
+    )
+    out, prev = [], -np.inf
+    for k, t in enumerate(raw.t):
+        sel = (raw.imu_t > prev) & (raw.imu_t <= t)
+        out += loc.add(t, raw.ranges[k], raw.mask[k], imu_t=raw.imu_t[sel], imu=raw.imu[sel])
+        prev = t
+    out += loc.flush()
+    np.testing.assert_allclose([s for s, _ in out], steps.t)
+    np.testing.assert_allclose(np.array([p for _, p in out]), offline, atol=2e-4)
+    with pytest.raises(ValueError, match="before the last input"):
+        loc.add(raw.t[0], raw.ranges[0], raw.mask[0])
+
+
+def test_localizer_add_needs_a_step_rate(trained):
+    root, ckpt = trained
+    seq = read_sequence(root / "c")
+    loc = Localizer.from_checkpoint(ckpt, seq.anchors_w, seq.tags_b)
+    with pytest.raises(ValueError, match="resample_hz"):
+        loc.add(0.0, seq.ranges[0], seq.mask[0])
 
 
 def test_localizer_rejects_wrong_shapes(trained):
