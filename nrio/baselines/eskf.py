@@ -141,6 +141,13 @@ class InitOptions:
     yaw_sigma_floor: float = 0.05  # rad, added in quadrature to the ULS yaw spread
     reinit_pos_sigma: float = 0.3  # m, position std after a restart from one ULS solution
     reinit_vel_sigma: float = 1.0  # m/s
+    # Tags that cannot fix the rotation (one tag, tags on a line): the yaw is unknown at the
+    # start, so the filter is started from each of ``yaw_hypotheses`` yaws and run over the
+    # next ``yaw_search_s`` seconds, in which ULS must travel ``min_travel`` metres (else the
+    # start waits); the yaw whose ranges fit best (least robust NIS) starts the filter.
+    yaw_hypotheses: int = 12
+    yaw_search_s: float = 8.0
+    min_travel: float = 1.0  # m
 
 
 @dataclass
@@ -596,17 +603,17 @@ class ESKF:
         cov = np.zeros((T, N_OBS, N_OBS))
         rots = np.zeros((T, 3, 3))
         k0 = initial_window(seq.t, uls.valid, self.init.window, self.init.min_frames)
+        yaw = None
+        if k0 is not None and not uls.rot_valid[k0]:  # the tags give no yaw: search for one
+            k0, yaw = self._search_yaw(seq, prep, uls, k0)
         if k0 is None:
             log.warning("eskf: %s: never enough ULS solutions to start; ULS throughout", seq.name)
             return Trajectory(seq.t, poses, valid, {"status": status}, rot_valid=uls.rot_valid)
-        self._initialise(kf, seq, prep, uls, k0)
+        self._initialise(kf, seq, prep, uls, k0, yaw)
         planar = seq.meta.planar and seq.meta.height is not None
-        h_row = np.array([[0.0, 0.0, 1.0, 0.0, 0.0, 0.0]])
-        h_r = np.array([self.planar_sigma**2])
-        noise = self.noise
         lost_since = None  # time from which every range has been rejected
         diverged = False
-        sidx, midx = prep.seg_idx, prep.meas_idx
+        midx = prep.meas_idx
 
         def record(k, st):
             poses[k, :3] = kf.p
@@ -618,24 +625,10 @@ class ESKF:
         valid[k0] = True
         for k in range(k0 + 1, T):
             if not diverged:
-                s0, s1 = sidx[k - 1], sidx[k]
-                kf.propagate(
-                    prep.seg_f[s0:s1], prep.seg_w[s0:s1], prep.seg_dt[s0:s1], prep.seg_rem[s0:s1]
-                )
-                m0, m1 = midx[k], midx[k + 1]
-                n = m1 - m0
+                n = midx[k + 1] - midx[k]
                 st = ST_OK if n else ST_NO_RANGES
-                if n or planar:
-                    H, e, r = kf.range_rows(
-                        prep.z[m0:m1], prep.anchors[m0:m1], prep.levers[m0:m1], noise
-                    )
-                    gated = None
-                    if planar:
-                        H = np.concatenate([H, h_row])
-                        e = np.append(e, seq.meta.height - kf.p[2])
-                        r = np.concatenate([r, h_r])
-                        gated = np.arange(len(e)) < n
-                    stats = kf.update(H, e, r, gated)
+                stats = self._advance(kf, seq, prep, k, planar)
+                if stats is not None:
                     used[k], rejected[k], nis[k] = stats.used, stats.rejected, stats.nis
                     diverged = not stats.ok
                     if n >= self.min_ranges_lockout and stats.rejected == n:
@@ -674,9 +667,75 @@ class ESKF:
         # the filter integrates the gyroscope: a rotation wherever it runs
         return Trajectory(seq.t, poses, valid, info, rot_valid=on | uls.rot_valid)
 
+    def _advance(self, kf: ErrorStateKF, seq: Sequence, prep: Prepared, k: int, planar: bool):
+        """Propagate from step k - 1 to k and fuse step k's ranges (and, planar, the known
+        height): the update's `UpdateStats`, or None when there was nothing to fuse."""
+        s0, s1 = prep.seg_idx[k - 1], prep.seg_idx[k]
+        kf.propagate(prep.seg_f[s0:s1], prep.seg_w[s0:s1], prep.seg_dt[s0:s1], prep.seg_rem[s0:s1])
+        m0, m1 = prep.meas_idx[k], prep.meas_idx[k + 1]
+        n = m1 - m0
+        if not (n or planar):
+            return None
+        H, e, r = kf.range_rows(prep.z[m0:m1], prep.anchors[m0:m1], prep.levers[m0:m1], self.noise)
+        gated = None
+        if planar:
+            H = np.concatenate([H, np.array([[0.0, 0.0, 1.0, 0.0, 0.0, 0.0]])])
+            e = np.append(e, seq.meta.height - kf.p[2])
+            r = np.concatenate([r, [self.planar_sigma**2]])
+            gated = np.arange(len(e)) < n
+        return kf.update(H, e, r, gated)
+
+    def _search_yaw(self, seq: Sequence, prep: Prepared, uls, k0: int):
+        """(start step, yaw) for a start without a yaw from the tags (`InitOptions`): the first
+        start from ``k0`` on whose next ``yaw_search_s`` seconds ULS travels ``min_travel``,
+        and the hypothesis yaw that fits those seconds' ranges best; (None, None) if none."""
+        o, t = self.init, seq.t
+        planar = seq.meta.planar and seq.meta.height is not None
+        ok = np.flatnonzero(uls.valid)
+        while k0 is not None:
+            end = int(np.searchsorted(t, t[k0] + o.yaw_search_s, side="right"))
+            span = ok[(ok >= k0) & (ok < end)]
+            pos = uls.poses[span, :3]
+            if len(span) and np.linalg.norm(pos - pos[0], axis=1).max() >= o.min_travel:
+                break
+            later = ok[t[ok] > t[k0] + 1.0]  # wait a second and try again
+            k0 = None if not len(later) else int(later[0])
+        if k0 is None:
+            return None, None
+        yaws = np.linspace(-np.pi, np.pi, o.yaw_hypotheses, endpoint=False)
+        costs = []
+        for yaw in yaws:
+            kf = self.make_filter(seq)
+            self._initialise(kf, seq, prep, uls, k0, yaw)
+            cost = 0.0
+            for k in range(k0 + 1, end):
+                stats = self._advance(kf, seq, prep, k, planar)
+                if stats is None:
+                    continue
+                if not (stats.ok and kf.finite()):
+                    cost = np.inf
+                    break
+                # robust: a rejected range costs as much as a fused one at the gate
+                cost += stats.nis + stats.rejected * 10.0
+            costs.append(cost)
+        best = int(np.argmin(costs))
+        log.info(
+            "eskf: %s: no yaw from the tags; started at t=%.2f s with yaw %.0f deg, the best "
+            "of %d hypotheses over %.0f s",
+            seq.name,
+            t[k0],
+            np.degrees(yaws[best]),
+            len(yaws),
+            o.yaw_search_s,
+        )
+        return k0, float(yaws[best])
+
     # -------------------------------------------------------------------- initialisation
-    def _initialise(self, kf: ErrorStateKF, seq: Sequence, prep: Prepared, uls, k1: int) -> None:
-        """State at step ``k1`` from the window of ULS solutions and IMU samples ending there."""
+    def _initialise(
+        self, kf: ErrorStateKF, seq: Sequence, prep: Prepared, uls, k1: int, yaw=None
+    ) -> None:
+        """State at step ``k1`` from the window of ULS solutions and IMU samples ending there
+        (``yaw``: the start's yaw when the tags give none, `_search_yaw`)."""
         o, t = self.init, seq.t
         win = np.nonzero((t > t[k1] - o.window - 1e-9) & (np.arange(len(t)) <= k1))[0]
         k0 = int(win[0])
@@ -730,7 +789,10 @@ class ESKF:
         frames = win[prep.meas_idx[win + 1] > prep.meas_idx[win]]
         body = Rotation.from_matrix(R0.as_matrix())
         D = rel_end.inv() * rel[np.clip(prep.seg_idx[frames] - s0, 0, len(phi) - 1)]
-        p, yaw, sy2 = self._yaw_position(prep, frames, t[frames] - t[k1], D, body, p, v)
+        if yaw is None:
+            p, yaw, sy2 = self._yaw_position(prep, frames, t[frames] - t[k1], D, body, p, v)
+        else:  # a hypothesis: half the spacing of the hypotheses
+            sy2 = (np.pi / max(o.yaw_hypotheses, 1)) ** 2
         R = Rotation.from_rotvec([0.0, 0.0, yaw]) * body
         sp2 = var + o.pos_sigma_floor**2
         sv = o.vel_sigma_static if static else o.vel_sigma_moving

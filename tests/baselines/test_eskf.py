@@ -260,3 +260,40 @@ def test_propagation_follows_a_noiseless_imu():
     assert np.abs(kf.p - end[:3]).max() < 2e-3
     err = Rotation.from_quat(end[3:]).inv() * Rotation.from_matrix(kf.R)
     assert np.degrees(err.magnitude()) < 1e-2
+
+
+@cache
+def indoor_one_tag(duration: float = 30.0):
+    """A short simulated indoor run (planar trolley, IMU) seen by its first tag alone."""
+    cfg = load_scene_config(
+        "indoor", {"splits": {s: {"count": 1, "duration": duration} for s in ("train", "test")}}
+    )
+    seq = Simulator(cfg, seed=0).sequence("test", 0).sequence
+    return dataclasses.replace(
+        seq,
+        tag_ids=seq.tag_ids[:1],
+        tags_b=seq.tags_b[:1],
+        ranges=seq.ranges[:, :1],
+        mask=seq.mask[:, :1],
+    )
+
+
+@pytest.mark.parametrize("asynchronous", [False, True])
+def test_one_tag_starts_from_a_yaw_hypothesis_and_tracks(asynchronous, caplog):
+    """One tag fixes no yaw: the start waits for motion and picks the yaw hypothesis whose
+    ranges fit best; with the ranges polled one anchor at a time it fuses each as it comes."""
+    from nrio.data.synthetic import round_robin
+
+    seq = indoor_one_tag()
+    if asynchronous:
+        rr = round_robin(seq, per_anchor_hz=5.0)
+        noise = 0.03 * np.random.default_rng(0).standard_normal(rr.ranges.shape)
+        seq = with_ranges(rr, np.where(rr.mask, rr.ranges + noise, 0.0), rr.mask)
+    with caplog.at_level("INFO", logger="nrio.eskf"):
+        traj = ESKF().estimate(seq)
+    assert "no yaw from the tags" in caplog.text
+    err = frame_errors(traj, seq)
+    on = traj.info["status"] == ST_OK
+    assert on.mean() > 0.6 and traj.rot_valid[on].all()
+    assert rmse(err["xy"][on]) < 0.15
+    assert rmse(err["rot_deg"][on]) < 10.0
