@@ -1,6 +1,7 @@
-# nrio-sim scene=indoor|outdoor|tunnel seed=0 out=DIR: simulate a scene's train/val/test
-# sequences into DIR (generic format + labels.csv, range_labels.csv, imu_bias.csv per sequence;
-# splits.yaml, scene.yaml and scene.png at the top). See docs/simulator.md.
+# nrio-sim scene=indoor|outdoor|tunnel|rover seed=0 out=DIR: simulate a scene's train/val/test
+# (and test_seen) sequences into DIR (generic format + labels.csv, range_labels.csv,
+# imu_bias.csv per sequence; splits.yaml, scene.yaml and scene.png at the top).
+# See docs/simulator.md.
 defaults:
   - scene: tunnel
   - _self_

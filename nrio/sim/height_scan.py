@@ -95,14 +95,16 @@ def height_report(
     names = read_splits(root)
     seqs = read_split(root, names[split])
     bias = PairBias("mean").fit(read_split(root, names["train"]))
-    true_anchors = sim.scene.anchors_w
-    plane = float(np.mean(true_anchors[:, 2]))
     found: dict[str, list] = {}
     heights = []
     for seq in seqs:
+        layout = sim.layout_of(seq.name)  # the flight's true anchors
+        true_anchors = layout.anchors_w
+        plane = float(np.mean(true_anchors[:, 2]))
         poses = seq.gt_at_steps()
         heights.append(poses[:, 2] - plane)
-        unbiased = np.where(seq.mask, seq.ranges - sim.pair_bias[None], 0.0)
+        pair_bias = sim.pair_bias[:, layout.columns]
+        unbiased = np.where(seq.mask, seq.ranges - pair_bias[None], 0.0)
         flags = _flags(seq, root)
         calibrated = bias.correct(seq)
         cases = {

@@ -7,6 +7,9 @@
   ranges with a blocked line of sight / a multipath excursion).
 - ``range_labels.csv``: one row per valid range, in the order of ranges.csv: ``t``, ``tag_id``,
   ``anchor_id``, ``true_range`` (m), ``nlos``, ``multipath`` (0/1).
+  With round-robin ranging each step holds one range: ``num_anchors`` then counts the anchors
+  with a valid range among the last round of exchanges (one per tag-anchor pair), up to and
+  including the step. `labels_at` gives the labels at other times (e.g. resampled steps).
 - ``imu_bias.csv``: the true IMU biases in imu.csv: ``t, bax, bay, baz, bwx, bwy, bwz``.
 - the dataset root holds ``splits.yaml`` (sequence names per split, seed, config hash) and
   ``scene.yaml`` (the resolved scene config).
@@ -17,6 +20,7 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
+import numpy as np
 import pandas as pd
 import yaml
 
@@ -65,6 +69,22 @@ def read_labels(seq_dir: str | Path) -> pd.DataFrame:
     for c in BOOL_LABELS:
         df[c] = df[c].astype(bool)
     return df
+
+
+def labels_at(labels: pd.DataFrame, t: np.ndarray) -> pd.DataFrame:
+    """The labels at times ``t``: for each, the latest label row at or before it (the first
+    row before the first label), with ``t`` replaced by the times asked for.
+
+    For steps that are not the stored ones, e.g. steps resampled from round-robin ranges
+    (``data.resample_hz``): a step at ``t`` holds the ranges measured up to ``t``, and the
+    body's condition then is that of the latest stored step.
+    """
+    t = np.asarray(t, dtype=np.float64)
+    lt = labels["t"].to_numpy(np.float64)
+    k = np.clip(np.searchsorted(lt, t + 1e-9, side="right") - 1, 0, len(lt) - 1)
+    out = labels.iloc[k].reset_index(drop=True)
+    out["t"] = t
+    return out
 
 
 def read_range_labels(seq_dir: str | Path) -> pd.DataFrame:

@@ -1,5 +1,6 @@
 """Scene plot: a top view (anchors, hull or tunnel walls, obstacles, trajectories coloured by the
-number of anchors measured) and, below, the anchor count and NLOS share over the first track.
+number of anchors measured) and, below, the anchor count and NLOS share over the first track
+(over the last second where each step holds one range).
 
 Uses matplotlib's object API on an Agg canvas: no pyplot state, no display needed.
 """
@@ -25,6 +26,7 @@ def plot_scene(
     tracks: list[tuple[Sequence, pd.DataFrame]],
     path: str | Path,
     title: str | None = None,
+    anchors_w: np.ndarray | None = None,
 ) -> Path:
     """Draw a scene and some of its sequences to a PNG.
 
@@ -32,11 +34,11 @@ def plot_scene(
         scene: the scene (true anchor positions are drawn).
         tracks: (sequence, its labels) pairs; positions are the ground truth at the steps.
         path: PNG file to write.
+        anchors_w: [A, 3] true anchors to draw instead of the scene's (a flight's own layout).
     """
     path = Path(path)
-    span = np.ptp(
-        np.concatenate([scene.anchors_w[:, :2]] + [s.gt[:, :2] for s, _ in tracks]), axis=0
-    )
+    anchors_w = scene.anchors_w if anchors_w is None else np.asarray(anchors_w, float)
+    span = np.ptp(np.concatenate([anchors_w[:, :2]] + [s.gt[:, :2] for s, _ in tracks]), axis=0)
     aspect = float(np.clip(span[1] / max(span[0], 1e-6), 0.15, 1.0))
     width = 13.0 if aspect < 0.5 else 9.0
     fig = Figure(figsize=(width, width * aspect * 0.75 + 3.2), layout="constrained")
@@ -46,19 +48,19 @@ def plot_scene(
         top.plot(wall[:, 0], wall[:, 1], color="0.3", lw=1.5)
     for poly, _height in scene.obstacles:
         top.add_patch(Polygon(poly, closed=True, color="0.6", alpha=0.7, lw=0))
-    if scene.centreline is None and scene.num_anchors >= 3:
-        hull = ConvexHull(scene.anchors_w[:, :2])
-        ring = scene.anchors_w[np.append(hull.vertices, hull.vertices[0]), :2]
+    if scene.centreline is None and len(anchors_w) >= 3:
+        hull = ConvexHull(anchors_w[:, :2])
+        ring = anchors_w[np.append(hull.vertices, hull.vertices[0]), :2]
         top.plot(ring[:, 0], ring[:, 1], "--", color="tab:gray", lw=1, label="anchor hull")
     top.scatter(
-        scene.anchors_w[:, 0],
-        scene.anchors_w[:, 1],
+        anchors_w[:, 0],
+        anchors_w[:, 1],
         marker="^",
         s=50,
         c="tab:red",
         edgecolors="k",
         zorder=4,
-        label=f"{scene.num_anchors} anchors",
+        label=f"{len(anchors_w)} anchors",
     )
     # Colour by the anchor count where it varies (tunnel), else by inside / outside the hull.
     by_count = any(lab["num_anchors"].nunique() > 1 for _, lab in tracks)
@@ -98,6 +100,11 @@ def plot_scene(
         t = lab["t"].to_numpy()
         bottom.step(t, lab["num_anchors"], where="post", color="tab:blue", label="anchors measured")
         share = lab["num_nlos"] / lab["num_ranges"].clip(lower=1)
+        if len(t) > 1 and lab["num_ranges"].max() <= 1:  # one range per step: share over 1 s
+            window = max(1, int(round(1.0 / float(np.median(np.diff(t))))))
+            share = lab["num_nlos"].rolling(window, min_periods=1).sum() / lab[
+                "num_ranges"
+            ].rolling(window, min_periods=1).sum().clip(lower=1)
         twin = bottom.twinx()
         twin.plot(t, share, color="tab:orange", lw=0.8, alpha=0.8, label="NLOS share")
         twin.set_ylim(0, 1)

@@ -24,8 +24,9 @@ from nrio.baselines.uls import ULS
 from nrio.data.folder import read_split
 from nrio.evaluation.metrics import frame_errors
 from nrio.geometry.crlb import filter_position_bound, position_crlb
+from nrio.geometry.poses import tag_positions_w
 from nrio.sim.generate import Simulator, ensure_dataset, load_scene_config
-from nrio.sim.labels import read_labels, read_range_labels, read_splits
+from nrio.sim.labels import labels_at, read_labels, read_range_labels, read_splits
 from nrio.training.prepare import height_prior
 
 
@@ -44,6 +45,8 @@ def _subsets(labels) -> dict[str, np.ndarray]:
 
 
 WELL_POSED = 10.0  # m: frames whose position CRLB exceeds this are unobservable in practice
+RESAMPLE_HZ = 10.0  # Hz: steps assembled from round-robin ranges (conf/data/sim_rover.yaml)
+RESAMPLE_MAX_AGE_S = 0.25  # s: oldest range a step holds
 
 
 def uls_report(
@@ -64,19 +67,31 @@ def uls_report(
         well-posed frames and ``well_posed`` (their fraction); for scenes with an IMU
         ``filter`` and ``filter_nocal`` (RMS over all frames of the causal xyz bound, the pair
         biases known / unknown with the simulator's std; `causal_bounds`) and ``filter_z``.
+
+    Round-robin scenes are evaluated on steps assembled at `RESAMPLE_HZ` (each pair's latest
+    range at most `RESAMPLE_MAX_AGE_S` old, as ``data.resample_hz`` does), with the labels of
+    the latest stored step (`labels_at`) and sigma(d) at the true distances of the step.
     """
     cfg = load_scene_config(scene)
     ds = ensure_dataset(cfg, root=root, seed=seed)
     names = read_splits(ds)[split]
-    seqs = read_split(ds, names)
-    labels = [read_labels(ds / n) for n in names]
     sim = Simulator(cfg, seed)  # the true anchors and the channel's sigma(d)
-    sigmas = [channel_sigma(sim, ds, seq) for seq in seqs]
+    if sim.uwb.schedule == "round_robin":
+        seqs = read_split(ds, names, resample_hz=RESAMPLE_HZ, resample_max_age_s=RESAMPLE_MAX_AGE_S)
+        labels = [labels_at(read_labels(ds / n), seq.t) for n, seq in zip(names, seqs, strict=True)]
+        sigmas = [geometric_sigma(sim, seq) for seq in seqs]
+    else:
+        seqs = read_split(ds, names)
+        labels = [read_labels(ds / n) for n in names]
+        sigmas = [channel_sigma(sim, ds, seq) for seq in seqs]
     crlb = []
     for seq, sigma in zip(seqs, sigmas, strict=True):
+        if seq.num_tags == 1 and not seq.meta.planar:  # one tag: orientation not in the ranges
+            crlb.append(tag_position_crlb(sim.layout_of(seq.name).anchors_w, seq, sigma))
+            continue
         crlb.append(
             position_crlb(
-                sim.scene.anchors_w,
+                sim.layout_of(seq.name).anchors_w,  # the flight's true anchors
                 seq.tags_b,
                 seq.gt_at_steps(),
                 sigma,
@@ -125,6 +140,29 @@ def uls_report(
     return rows
 
 
+def tag_position_crlb(anchors_w: np.ndarray, seq, sigma: np.ndarray) -> np.ndarray:
+    """[T] position CRLB (m) of a single tag, its orientation known: ranges from one tag do
+    not hold the body's orientation (`position_crlb` needs it from several tags); inf where the
+    ranges of a step do not fix the position."""
+    q = tag_positions_w(seq.gt_at_steps(), seq.tags_b)[:, 0]  # [T, 3]
+    u = q[:, None] - anchors_w[None]
+    u /= np.linalg.norm(u, axis=-1, keepdims=True).clip(1e-12)
+    w = seq.mask[:, 0] / sigma[:, 0] ** 2  # [T, A]
+    F = np.einsum("tai,ta,taj->tij", u, w, u)
+    out = np.full(len(q), np.inf)
+    ok = np.linalg.cond(F) < 1e12
+    out[ok] = np.sqrt(np.trace(np.linalg.inv(F[ok]), axis1=1, axis2=2))
+    return out
+
+
+def geometric_sigma(sim: Simulator, seq) -> np.ndarray:
+    """[T, M, A] sigma(d) at the true tag-anchor distances of each step (1 where nothing was
+    measured): for steps that are not the stored ones (resampled round-robin ranges)."""
+    q = tag_positions_w(seq.gt_at_steps(), seq.tags_b)
+    d = np.linalg.norm(q[:, :, None] - sim.layout_of(seq.name).anchors_w[None, None], axis=-1)
+    return np.where(seq.mask, sim.uwb.sigma_at(d), 1.0)
+
+
 def channel_sigma(sim: Simulator, root: Path, seq) -> np.ndarray:
     """[T, M, A] std of the Gaussian part of the channel, sigma(d) at each measured range's
     true distance (1 where nothing was measured)."""
@@ -145,7 +183,12 @@ def causal_bounds(sim: Simulator, root: Path, seqs, sigmas) -> dict[str, np.ndar
     range. Returns ``filter`` (pair biases known), ``filter_nocal`` (unknown, the
     installation's ``pair_bias_std``) and ``filter_z`` (known), each [sum of T].
     """
-    train = read_split(root, read_splits(root)["train"])
+    resample = (
+        {"resample_hz": RESAMPLE_HZ, "resample_max_age_s": RESAMPLE_MAX_AGE_S}
+        if sim.uwb.schedule == "round_robin"
+        else {}
+    )
+    train = read_split(root, read_splits(root)["train"], **resample)
     if any(s.meta.planar for s in train):  # the height is known
         z_std = 1e-3
     else:  # the train flights' heights: what model.start_height_prior fuses with
@@ -158,7 +201,8 @@ def causal_bounds(sim: Simulator, root: Path, seqs, sigmas) -> dict[str, np.ndar
     )
     out: dict[str, list] = {"filter": [], "filter_nocal": [], "filter_z": []}
     for seq, sigma in zip(seqs, sigmas, strict=True):
-        args = (sim.scene.anchors_w, seq.tags_b, seq.gt_at_steps(), seq.t, sigma, seq.mask)
+        anchors = sim.layout_of(seq.name).anchors_w
+        args = (anchors, seq.tags_b, seq.gt_at_steps(), seq.t, sigma, seq.mask)
         known = filter_position_bound(*args, **kw).numpy()
         unknown = filter_position_bound(*args, pair_bias_std=sim.uwb.pair_bias_std, **kw).numpy()
         out["filter"].append(np.linalg.norm(known, axis=-1))

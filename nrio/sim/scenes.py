@@ -11,6 +11,13 @@ Three scene kinds (``geometry.kind`` in conf/scene/*.yaml):
   (outdoor);
 - ``tunnel``: a centreline of straight and circular pieces, walls on both sides, anchors along
   the walls at about one height, obstacles placed in tunnel coordinates, flights along the tunnel.
+
+A ``room`` or ``field`` scene may leave ``geometry.anchors`` empty and draw the anchors of each
+flight instead (the ``layouts`` block, `nrio.sim.layouts`).
+
+Motions (``trajectory.kind``): ``planar`` (a trolley at a constant height), ``approach`` and
+``tunnel`` (multirotor flights), ``ground`` (a vehicle driving over gently rolling terrain
+between random goals in a box, keeping ``clearance`` from the obstacles).
 """
 
 from __future__ import annotations
@@ -20,7 +27,15 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial import ConvexHull, QhullError
 
-from nrio.sim.trajectory import Motion, MotionLimits, make_motion, random_goals_in_box
+from nrio.sim.layouts import distance_to_polygons
+from nrio.sim.trajectory import (
+    Motion,
+    MotionLimits,
+    Terrain,
+    make_ground_motion,
+    make_motion,
+    random_goals_in_box,
+)
 
 BLOCKER_KINDS = ("wall", "obstacle")
 
@@ -228,6 +243,7 @@ class Scene:
         trajectory: the ``trajectory`` config block (see `Scene.make_motion`).
         centreline: the tunnel's centreline (tunnel scenes only).
         walls: polylines [K, 2] for plots; obstacles: (footprint [4, 2], height) for plots.
+        terrain: the ground of ``ground`` motions (None for the other kinds).
     """
 
     name: str
@@ -244,6 +260,7 @@ class Scene:
     centreline: Centreline | None = None
     walls: list[np.ndarray] = field(default_factory=list)
     obstacles: list[tuple[np.ndarray, float]] = field(default_factory=list)
+    terrain: Terrain | None = None
 
     @property
     def num_anchors(self) -> int:
@@ -272,8 +289,20 @@ class Scene:
             if self.centreline is None:
                 raise ValueError("trajectory kind 'tunnel' needs a tunnel geometry")
             start, goals = _tunnel_goals(cfg, speed, self.centreline, rng)
+        elif kind == "ground":
+            polys = [poly for poly, _height in self.obstacles]
+            start, goals = _clear_goals(cfg, speed, polys, rng)
+            return make_ground_motion(
+                start,
+                goals,
+                duration,
+                limits,
+                self.terrain if self.terrain is not None else Terrain.flat(),
+                height=cfg["height"],
+                reach=cfg["reach"],
+            )
         else:
-            raise ValueError(f"unknown trajectory kind {kind!r} (planar, approach, tunnel)")
+            raise ValueError(f"unknown trajectory kind {kind!r} (planar, approach, tunnel, ground)")
         return make_motion(
             start,
             goals,
@@ -304,6 +333,44 @@ def _approach_goals(cfg: dict, speed, rng):
     return start, goals()
 
 
+GOAL_TRIES = 10_000  # draws per goal before the free space is declared too small
+
+
+def _clear_goals(cfg: dict, speed, polys: list[np.ndarray], rng):
+    """Start and goals in the box ``region`` whose straight connections keep ``clearance`` (m)
+    from every obstacle footprint (checked every 0.2 m along them)."""
+    low, high = np.array(cfg["region"]["low"], float), np.array(cfg["region"]["high"], float)
+    clearance = float(cfg.get("clearance", 0.0))
+
+    def clear(pts: np.ndarray) -> bool:
+        return not polys or bool((distance_to_polygons(pts, polys) >= clearance).all())
+
+    def draw(prev: np.ndarray | None) -> np.ndarray:
+        for _ in range(GOAL_TRIES):
+            g = rng.uniform(low, high)
+            if prev is None:
+                path = g[None]
+            else:
+                n = max(2, int(np.ceil(np.linalg.norm(g - prev) / 0.2)) + 1)
+                path = prev + np.linspace(0.0, 1.0, n)[:, None] * (g - prev)
+            if clear(path):
+                return g
+        raise ValueError(
+            f"no goal clear of the obstacles by {clearance} m in {GOAL_TRIES} draws: "
+            "lower trajectory.clearance or widen trajectory.region"
+        )
+
+    start = draw(None)
+
+    def goals():
+        prev = start
+        while True:
+            prev = draw(prev)
+            yield prev, float(rng.uniform(*speed))
+
+    return start, goals()
+
+
 def _tunnel_goals(cfg: dict, speed, cl: Centreline, rng):
     """Fly along the tunnel in one direction, turning back near its ends."""
     margin, lat, alt = cfg["end_margin"], cfg["lateral"], cfg["altitude"]
@@ -330,7 +397,8 @@ def build_scene(cfg: dict, rng: np.random.Generator) -> Scene:
 
     Args:
         cfg: the scene config.
-        rng: draws the installation: anchor height jitter and survey errors.
+        rng: draws the installation: anchor height jitter, survey errors and (``ground``
+            motions) the terrain.
     """
     geo = cfg["geometry"]
     kind = geo["kind"]
@@ -369,6 +437,15 @@ def build_scene(cfg: dict, rng: np.random.Generator) -> Scene:
     tags = np.array(cfg["tags"], dtype=float).reshape(-1, 3)
     traj = cfg["trajectory"]
     planar = traj["kind"] == "planar"
+    terrain = None
+    if traj["kind"] == "ground":
+        ground = traj.get("terrain") or {}
+        terrain = Terrain.random(
+            float(ground.get("std", 0.0)),
+            tuple(ground.get("wavelength", (5.0, 15.0))),
+            int(ground.get("waves", 0)),
+            rng,
+        )
     return Scene(
         name=cfg["name"],
         anchor_ids=[f"a{j:02d}" for j in range(len(anchors))],
@@ -384,6 +461,7 @@ def build_scene(cfg: dict, rng: np.random.Generator) -> Scene:
         centreline=centreline,
         walls=walls,
         obstacles=obstacles,
+        terrain=terrain,
     )
 
 

@@ -10,7 +10,9 @@ not only at the knots. The spline's derivatives are exact polynomials.
 Orientation is a scipy `RotationSpline` (C2, exact body angular rate) through attitude knots:
 yaw only for a planar trolley; for a multirotor the body z axis points along the specific force
 (the thrust direction, so roll and pitch follow the acceleration as they must for a quadrotor),
-and the yaw either follows the direction of motion or wanders on its own.
+and the yaw either follows the direction of motion or wanders on its own; for a ground vehicle
+on gently rolling `Terrain` (`make_ground_motion`) the body z axis is the ground's normal and
+the yaw follows the direction of motion.
 """
 
 from __future__ import annotations
@@ -300,3 +302,100 @@ def random_goals_in_box(
     low, high = np.asarray(low, float), np.asarray(high, float)
     while True:
         yield rng.uniform(low, high), float(rng.uniform(*speed))
+
+
+# -------------------------------------------------------------------------- ground vehicle
+@dataclass
+class Terrain:
+    """Gently rolling ground: z = sum_i a_i cos(k_i . xy + phi_i) (m), a sum of plane waves.
+
+    Attributes:
+        amplitude: [W] m per wave.
+        wavevector: [W, 2] rad/m.
+        phase: [W] rad.
+    """
+
+    amplitude: np.ndarray
+    wavevector: np.ndarray
+    phase: np.ndarray
+
+    @classmethod
+    def random(
+        cls, std: float, wavelength: tuple[float, float], waves: int, rng: np.random.Generator
+    ) -> Terrain:
+        """``waves`` waves of random direction, wavelength and phase; height std ``std`` (m)."""
+        lam = rng.uniform(*wavelength, waves)
+        heading = rng.uniform(-np.pi, np.pi, waves)
+        k = (2 * np.pi / lam)[:, None] * np.stack([np.cos(heading), np.sin(heading)], axis=1)
+        amp = np.full(waves, std * np.sqrt(2.0 / max(waves, 1)))  # cos^2 averages 1/2
+        return cls(amp, k, rng.uniform(-np.pi, np.pi, waves))
+
+    @classmethod
+    def flat(cls) -> Terrain:
+        return cls(np.zeros(0), np.zeros((0, 2)), np.zeros(0))
+
+    def height(self, xy: np.ndarray) -> np.ndarray:
+        """Ground height [N] (m) at points [N, 2]."""
+        return np.cos(np.asarray(xy, float) @ self.wavevector.T + self.phase) @ self.amplitude
+
+    def gradient(self, xy: np.ndarray) -> np.ndarray:
+        """d height / d xy [N, 2]."""
+        s = -np.sin(np.asarray(xy, float) @ self.wavevector.T + self.phase) * self.amplitude
+        return s @ self.wavevector
+
+    def normal(self, xy: np.ndarray) -> np.ndarray:
+        """Unit upward normals [N, 3] of the ground at points [N, 2]."""
+        g = self.gradient(xy)
+        n = np.concatenate([-g, np.ones((len(g), 1))], axis=1)
+        return n / np.linalg.norm(n, axis=1, keepdims=True)
+
+
+def surface_attitude(normal_w: np.ndarray, yaw: np.ndarray) -> Rotation:
+    """Attitude of a vehicle on the ground: body z along the normal, body x toward ``yaw``.
+
+    Args:
+        normal_w: [K, 3] unit ground normals in W.
+        yaw: [K] heading of the body x axis (radians about z of W).
+    """
+    x_c = np.stack([np.cos(yaw), np.sin(yaw), np.zeros_like(yaw)], axis=1)
+    y_b = np.cross(normal_w, x_c)
+    y_b /= np.linalg.norm(y_b, axis=1, keepdims=True)
+    x_b = np.cross(y_b, normal_w)
+    return Rotation.from_matrix(np.stack([x_b, y_b, normal_w], axis=-1))
+
+
+def make_ground_motion(
+    start: np.ndarray,
+    goals: Goals,
+    duration: float,
+    limits: MotionLimits,
+    terrain: Terrain,
+    height: float,
+    reach: float = 0.5,
+) -> Motion:
+    """A ground vehicle driving over ``terrain`` with its body origin ``height`` above it.
+
+    The xy walk is that of the planar trolley (bounded speed and acceleration in xy); z follows
+    the ground (control points at ``terrain + height``), the body z axis is the ground's normal
+    and the yaw follows the direction of motion (``limits.yaw_mode`` must be ``follow``).
+
+    Args:
+        start: [2] start position (xy) in W.
+        goals: xy goal source.
+    """
+    if limits.yaw_mode != "follow":
+        raise ValueError("a ground vehicle's yaw follows its motion: use yaw mode 'follow'")
+    h = limits.knot_spacing
+    num = num_control_points(duration, h)
+    rest = int(round(limits.rest / h)) + DEGREE
+    P = steer_walk(start, goals, num, h, limits.max_speed, limits.max_accel, reach, rest=rest)
+    P = np.concatenate([P[:, :2], (terrain.height(P[:, :2]) + float(height))[:, None]], axis=1)
+    V = np.diff(P, axis=0) / h
+    yaw_ctrl = heading_control_points(V, h, limits.max_yaw_rate, min_speed=0.05)
+    yaw_ctrl = np.append(yaw_ctrl, yaw_ctrl[-1])
+    pos = uniform_bspline(P, h)
+    yaw = uniform_bspline(yaw_ctrl, h)
+    t_end = (num - DEGREE) * h
+    t_rot = np.arange(int(np.floor(t_end / ROTATION_KNOT_SPACING)) + 1) * ROTATION_KNOT_SPACING
+    rot = surface_attitude(terrain.normal(pos(t_rot)[:, :2]), yaw(t_rot))
+    return Motion(pos, RotationSpline(t_rot, rot), float(duration), planar=False)

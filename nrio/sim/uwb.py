@@ -18,7 +18,15 @@ A measured range is
 
 A measurement exists when the pair is within ``max_range``, the anchor is available (anchor-loss
 schedules below), the packet is not lost (``packet_loss``) and, when blocked, it survives the
-surface's ``loss`` probability. All pairs of one step are measured at the step time.
+surface's ``loss`` probability.
+
+Ranging schedules (``schedule``):
+- ``synchronous``: every tag-anchor pair is measured at each step, steps at ``rate`` Hz;
+- ``round_robin``: one two-way exchange at a time, the tag-anchor pairs in turn (tag by tag,
+  anchor by anchor), ``poll_rate`` exchanges per second in all; exchange k starts at
+  ``k / poll_rate`` and completes after a uniform delay in ``[0, poll_jitter)`` (its time stamp),
+  and is lost as a whole with probability ``poll_drop`` (on top of the losses above).
+  `poll_schedule` gives the exchange times and the pair of each.
 """
 
 from __future__ import annotations
@@ -32,6 +40,8 @@ from scipy.special import log_ndtr
 from nrio.sim.scenes import BLOCKER_KINDS, Blockers
 
 MIN_RANGE = 1e-3  # m: the file format requires positive ranges
+SCHEDULES = ("synchronous", "round_robin")
+TIME_DECIMALS = 6  # round-robin exchange times are stamped to the microsecond
 
 
 @dataclass
@@ -49,7 +59,11 @@ class NlosParams:
 
 @dataclass
 class UwbParams:
-    """Ranging rate and channel parameters (see the module docstring; units m, s, Hz)."""
+    """Ranging schedule, rate and channel parameters (see the module docstring; m, s, Hz).
+
+    ``rate`` is the step rate of the ``synchronous`` schedule; ``poll_rate``, ``poll_jitter``
+    and ``poll_drop`` are those of ``round_robin``.
+    """
 
     rate: float = 20.0
     sigma: float = 0.05
@@ -67,8 +81,25 @@ class UwbParams:
     multipath_positive: bool = True
     packet_loss: float = 0.0
     max_range: float = 100.0
+    schedule: str = "synchronous"
+    poll_rate: float = 50.0
+    poll_jitter: float = 0.0
+    poll_drop: float = 0.0
 
     def __post_init__(self) -> None:
+        if self.schedule not in SCHEDULES:
+            raise ValueError(f"uwb.schedule: {self.schedule!r} not in {SCHEDULES}")
+        if self.schedule == "round_robin":
+            if not self.poll_rate > 0:
+                raise ValueError(f"uwb.poll_rate must be > 0 Hz, got {self.poll_rate}")
+            if not 0.0 <= self.poll_jitter < 1.0 / self.poll_rate:
+                raise ValueError(
+                    f"uwb.poll_jitter must lie in [0, 1 / poll_rate) = [0, "
+                    f"{1.0 / self.poll_rate:g}) s so that exchanges stay in order, "
+                    f"got {self.poll_jitter}"
+                )
+            if not 0.0 <= self.poll_drop < 1.0:
+                raise ValueError(f"uwb.poll_drop must lie in [0, 1), got {self.poll_drop}")
         unknown = [k for k in self.nlos if k not in BLOCKER_KINDS]
         if unknown:
             raise ValueError(f"uwb.nlos: unknown surface kind(s) {unknown}; use {BLOCKER_KINDS}")
@@ -98,6 +129,36 @@ def sample_pair_bias(
     return params.pair_bias_mean + params.pair_bias_std * rng.standard_normal(
         (num_tags, num_anchors)
     )
+
+
+def poll_schedule(
+    duration: float,
+    num_tags: int,
+    num_anchors: int,
+    params: UwbParams,
+    rng: np.random.Generator,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The exchanges of a ``round_robin`` schedule over ``[0, duration]`` seconds.
+
+    Exchange k starts at ``k / poll_rate`` and is stamped after a uniform delay in
+    ``[0, poll_jitter)`` (in whole microseconds), so the stamps increase strictly; it
+    measures pair ``k mod (M A)``: tag ``(k // A) mod M``, anchor ``k mod A``. Each anchor is
+    thus polled at ``poll_rate / (M A)`` Hz.
+
+    Returns:
+        (t [K] exchange times, polled [K, M, A] bool: the one pair each exchange measures)
+    """
+    k = np.arange(int(np.floor(duration * params.poll_rate + 1e-9)) + 1)
+    scale = 10**TIME_DECIMALS  # integer ticks: a delay below one slot never reorders stamps
+    start = np.round(k * (scale / params.poll_rate)).astype(np.int64)
+    delay = np.floor(rng.random(len(k)) * np.floor(params.poll_jitter * scale)).astype(np.int64)
+    t = (start + delay) / scale
+    keep = t <= duration
+    k, t = k[keep], t[keep]
+    pair = k % (num_tags * num_anchors)
+    polled = np.zeros((len(k), num_tags, num_anchors), dtype=bool)
+    polled[np.arange(len(k)), pair // num_anchors, pair % num_anchors] = True
+    return t, polled
 
 
 @dataclass
