@@ -13,6 +13,7 @@ defaults:
   - method@baselines.uls: uls            # classical baselines run in the same table
   - method@baselines.uls_calib: uls_calib
   - method@baselines.uls_knn: uls_knn
+  - method@baselines.ekf_cv: ekf_cv       # the UWB-only filter peer
   - experiment: indoor                   # after the baselines: it may switch one off (null)
   # what an experiment sets for one variant alone (conf/experiment_model/<experiment>_<model>
   # .yaml, where there is one): e.g. outdoor_ir_ulsg; the command line still wins

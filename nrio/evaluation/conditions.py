@@ -37,6 +37,7 @@ CONDITIONS: dict[str, Callable[[pd.DataFrame], np.ndarray]] = {
 LABEL_COLUMNS = ("num_anchors", "inside_hull", "missing_window", "few_anchors")
 ERROR_COLUMNS = ("xy", "xyz", "z", "rot_deg")
 TIME_TOL = 1e-6  # s: a label row belongs to a frame when their time stamps agree this well
+LABEL_HOLD_S = 0.25  # s: else the latest row at most this old (steps resampled from ranges)
 
 _SLICE = re.compile(r"\[[^\[\]]*\]$")
 
@@ -78,7 +79,9 @@ def labels_for(seq: Sequence, data_root: str | Path | None = None) -> pd.DataFra
 
 
 def align_labels(labels: pd.DataFrame, t: np.ndarray) -> tuple[pd.DataFrame, np.ndarray]:
-    """Label rows at the frame times ``t``.
+    """Label rows at the frame times ``t``: the row of the same time stamp, else (steps
+    assembled from asynchronous ranges, ``data.resample_hz``) the latest row at most
+    `LABEL_HOLD_S` before the frame, the body's condition at the last stored step.
 
     Returns:
         (labels with one row per frame, filled with the first row where unmatched; a bool array
@@ -91,8 +94,11 @@ def align_labels(labels: pd.DataFrame, t: np.ndarray) -> tuple[pd.DataFrame, np.
     j = np.clip(i - 1, 0, len(lt) - 1)
     nearest = np.where(np.abs(lt[j] - t) < np.abs(lt[i] - t), j, i)
     found = np.abs(lt[nearest] - t) <= TIME_TOL
-    rows = labels.iloc[order[nearest]].reset_index(drop=True)
-    return rows, found
+    before = np.clip(np.searchsorted(lt, t + TIME_TOL, side="right") - 1, 0, len(lt) - 1)
+    held = ~found & (lt[before] <= t + TIME_TOL) & (t - lt[before] <= LABEL_HOLD_S)
+    pick = np.where(held, before, nearest)
+    rows = labels.iloc[order[pick]].reset_index(drop=True)
+    return rows, found | held
 
 
 def condition_masks(aligned: pd.DataFrame, found: np.ndarray) -> dict[str, np.ndarray]:

@@ -134,9 +134,10 @@ def test_labels_found_in_the_simulator_cache(tmp_path, monkeypatch):
 
 def test_align_labels_by_time_and_unmatched_frames():
     lab = pd.DataFrame({"t": [0.0, 0.1, 0.2], "inside_hull": [True, False, True]})
-    rows, found = align_labels(lab, np.array([0.1, 0.2 + 1e-9, 0.35]))
-    np.testing.assert_array_equal(found, [True, True, False])
-    np.testing.assert_array_equal(rows["inside_hull"].to_numpy()[:2], [False, True])
+    rows, found = align_labels(lab, np.array([-0.1, 0.1, 0.2 + 1e-9, 0.15, 0.35, 0.5]))
+    # exact stamps; between stored steps (resampled steps) the latest label at most 0.25 s old
+    np.testing.assert_array_equal(found, [False, True, True, True, True, False])
+    np.testing.assert_array_equal(rows["inside_hull"].to_numpy()[1:5], [False, True, False, True])
 
 
 def test_broken_labels_warn_and_are_ignored(tmp_path):
