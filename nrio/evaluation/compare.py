@@ -40,7 +40,8 @@ from nrio.evaluation.tum import read_tum
 
 RUN_MARKERS = ("metrics.json", "config.yaml", ".hydra/config.yaml")
 GROUPING_EXCLUDED = {"seed", "model", "experiment", "ckpt_path", "ckpt"}  # resumed / predicted
-BASELINE_ORDER = ("uls", "uls_calib", "uls_knn", "eskf")
+BASELINE_ORDER = ("uls", "uls_calib", "uls_knn", "ekf_cv", "eskf")
+LOW_VALID = "estimated < 50 % of frames"  # the status of a row with a low_valid split
 METRIC_TITLES = {
     "ape_xy_rmse": "xy",
     "ape_xyz_rmse": "xyz",
@@ -272,6 +273,9 @@ def aggregate(runs: list[Run], split: str, metrics: list[str]) -> tuple[list[Row
             diverged = sum(r.diverged_epoch is not None for r in ok)
             if diverged:  # their figures are in the mean: say so beside it
                 row.status += f", {diverged} diverged"
+            low = sum(bool(r.metrics.get(f"{r.model}/{split}/low_valid")) for r in ok)
+            if low:
+                row.status += f", {LOW_VALID} in {low} run(s)"
             rows.append(row)
             for r in group:
                 if r.status != "ok":
@@ -288,6 +292,8 @@ def aggregate(runs: list[Run], split: str, metrics: list[str]) -> tuple[list[Row
                 base[m].append((r, vec))
         for m in sorted(base, key=_baseline_rank):
             row = Row(scene, m, "baseline", [r for r, _ in base[m]])
+            if any(r.metrics.get(f"{m}/{split}/low_valid") for r, _ in base[m]):
+                row.status = LOW_VALID
             seen = set()
             for _, vec in base[m]:
                 sig = tuple(None if v is None else round(v, 9) for v in vec)
@@ -339,6 +345,8 @@ def table_frame(
                     mean, std, n = row.stats(key)
                     n_max = max(n_max, n)
                     rec[col] = _fmt(mean, std, n, digits)
+                    if n == 0 and key.endswith("rot_deg_rmse") and row.values:
+                        rec[col] = "n/a"  # scored rows without a rotation estimate
                 ncol = f"{scene} n" if len(scenes) > 1 else "n"
                 rec[ncol] = "" if row is None else str(n_max)
                 if row is not None and row.status != "ok":

@@ -164,6 +164,22 @@ def test_a_run_that_diverged_in_training_is_marked_in_its_row_and_in_the_runs(mu
     assert "| ok: diverged in training, stopped after epoch 9 (callbacks.divergence) |" in md
 
 
+def test_low_valid_rows_are_marked_and_a_missing_rotation_reads_n_a(multirun, tmp_path):
+    run_dir = multirun / "experiment=tunnel,model=ug,seed=1"
+    metrics = json.loads((run_dir / "metrics.json").read_text())
+    metrics["ug/test/low_valid"] = 1
+    metrics["uls/test/low_valid"] = 1
+    (run_dir / "metrics.json").write_text(json.dumps(metrics))
+    compare([multirun], tmp_path / "out", metrics=["ape_xy_rmse", "ape_rot_deg_rmse"])
+    wide = pd.read_csv(tmp_path / "out" / "compare.csv")
+    assert wide[wide["method"] == "ug"].iloc[0]["status"].endswith(
+        "estimated < 50 % of frames in 1 run(s)"
+    )
+    assert wide[wide["method"] == "uls"].iloc[0]["status"] == "estimated < 50 % of frames"
+    md = (tmp_path / "out" / "compare.md").read_text()
+    assert "n/a" in md  # no run here scored a rotation
+
+
 def test_cli_writes_into_the_multirun_dir(multirun, capsys):
     assert main([str(multirun), "--no-plots", "--metrics", "ape_xy_rmse"]) == 0
     assert (multirun / "compare.md").is_file() and (multirun / "compare.csv").is_file()
