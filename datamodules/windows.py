@@ -219,6 +219,8 @@ class WindowDataModule(L.LightningDataModule):
         if self.range_bias_estimator:
             self.range_bias = PairBias(self.range_bias_estimator).fit(self.sequences["train"])
         for split, seqs in self.sequences.items():
+            if split not in ("train", "val"):  # windows come from these; test runs online
+                continue
             self.prepared[split] = [
                 prepare_sequence(s, self.uls, range_bias=self.range_bias) for s in seqs
             ]

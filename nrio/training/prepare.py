@@ -93,7 +93,7 @@ def prepare_sequence(
     out["step_dt"] = torch.from_numpy(step_durations(seq.t))
     if seq.has_imu:
         out.update(imu_per_step(seq.t, seq.imu_t, seq.imu))
-    if seq.has_gt:
+    if seq.has_gt and seq.gt_covered().all():  # training targets (train / val: all covered)
         gt = seq.gt_at_steps()
         out["gt_p_w"] = torch.from_numpy(gt[:, :3])
         out["gt_R_w"] = roma.unitquat_to_rotmat(torch.from_numpy(gt[:, 3:]))
