@@ -168,15 +168,8 @@ def _read_ranges(
     anc_idx = _index_ids(path, df["anchor_id"], anchor_ids, "anchor_id", "anchors")
     r = df["range"].to_numpy(dtype=np.float64)
     report.range_rows = len(r)
-    finite = np.isfinite(r)
     keep = np.ones(len(r), dtype=bool)
-    for bad, what in (
-        (np.isnan(r), "missing range value (NaN or empty)"),
-        (np.isinf(r), "non-finite range"),
-        (finite & (r < 0), "negative range"),
-        (r == 0, "zero range (omit the row when there is no measurement)"),
-        (finite & (r > MAX_PLAUSIBLE_RANGE), f"implausible range (> {MAX_PLAUSIBLE_RANGE:g} m)"),
-    ):
+    for bad, what in invalid_ranges(r, "omit the row when there is no measurement"):
         if bad.any():
             if not drop:
                 i = int(np.argmax(bad))
@@ -217,6 +210,19 @@ def _read_ranges(
     mask.reshape(-1)[flat] = True
     report.steps, report.measurements = len(steps), len(r_keep)
     return steps, ranges, mask
+
+
+def invalid_ranges(r: np.ndarray, zero_hint: str) -> list[tuple[np.ndarray, str]]:
+    """(rows, reason) of every kind of invalid range value in ``r``: NaN, infinite, negative,
+    zero (``zero_hint`` says what a zero means in the source) and implausible (> 1 km)."""
+    finite = np.isfinite(r)
+    return [
+        (np.isnan(r), "missing range value (NaN or empty)"),
+        (np.isinf(r), "non-finite range"),
+        (finite & (r < 0), "negative range"),
+        (r == 0, f"zero range ({zero_hint})"),
+        (finite & (r > MAX_PLAUSIBLE_RANGE), f"implausible range (> {MAX_PLAUSIBLE_RANGE:g} m)"),
+    ]
 
 
 def _index_ids(path: Path, col: pd.Series, ids: list[str], column: str, table: str) -> np.ndarray:

@@ -55,7 +55,7 @@ import pandas as pd
 import yaml
 
 from nrio.data.errors import DataFormatError
-from nrio.data.folder import MAX_PLAUSIBLE_RANGE, _read_points, write_sequence
+from nrio.data.folder import _read_points, invalid_ranges, write_sequence
 from nrio.data.report import DataReport
 from nrio.data.sequence import Meta, Sequence
 
@@ -1283,15 +1283,8 @@ def _build(bag: Path, data: _Data, mapping: dict, base, where, name) -> tuple[Se
     r = data.r_range[order]
     flat = _index(data.r_tag[order], tag_ids) * A + _index(data.r_anchor[order], anchor_ids)
     report.range_rows = len(r)
-    finite = np.isfinite(r)
     keep = np.ones(len(r), dtype=bool)
-    for bad, what in (
-        (np.isnan(r), "missing range value (NaN)"),
-        (np.isinf(r), "non-finite range"),
-        (finite & (r < 0), "negative range"),
-        (r == 0, "zero range (no measurement)"),
-        (finite & (r > MAX_PLAUSIBLE_RANGE), f"implausible range (> {MAX_PLAUSIBLE_RANGE:g} m)"),
-    ):
+    for bad, what in invalid_ranges(r, "no measurement"):
         report.drop(what, bad, line_offset=1)
         keep &= ~bad
     rows = np.flatnonzero(keep)
