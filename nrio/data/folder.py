@@ -173,7 +173,7 @@ def _read_ranges(
         if bad.any():
             if not drop:
                 i = int(np.argmax(bad))
-                raise DataFormatError(path, f"{what}: {r[i]!r}", line=i + 2, column="range")
+                raise DataFormatError(path, f"{what}: {float(r[i])!r}", line=i + 2, column="range")
             report.drop(what, bad)
             keep &= ~bad
     steps, k = np.unique(t[keep], return_inverse=True)
@@ -187,7 +187,7 @@ def _read_ranges(
             i = int(rows[np.argmax(dup)])
             raise DataFormatError(
                 path,
-                f"duplicated measurement (t={t[i]!r}, tag {df['tag_id'].iloc[i]!r}, "
+                f"duplicated measurement (t={plain(t[i], 6)}, tag {df['tag_id'].iloc[i]!r}, "
                 f"anchor {df['anchor_id'].iloc[i]!r})",
                 line=i + 2,
             )

@@ -142,8 +142,8 @@ class Sequence:
             k, i, j = (int(x[np.argmax(bad)]) for x in np.nonzero(self.mask))
             raise ValueError(
                 f"{where}: valid range at step {k}, tag {self.tag_ids[i]!r}, anchor "
-                f"{self.anchor_ids[j]!r} is {self.ranges[k, i, j]!r} (must be finite and > 0; "
-                "mark a missing measurement with mask False)"
+                f"{self.anchor_ids[j]!r} is {float(self.ranges[k, i, j])!r} (must be finite and "
+                "> 0; mark a missing measurement with mask False)"
             )
 
     # ------------------------------------------------------------------ sizes
