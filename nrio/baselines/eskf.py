@@ -646,7 +646,11 @@ class ESKF:
             # Diverged (now or before): restart from this step's ULS solution if it has one.
             valid[k] = False
             if uls.valid[k]:
-                self._restart(kf, uls, k)
+                if uls.rot_valid[k]:
+                    self._restart(kf, uls, k)
+                else:  # the diverged yaw is no start: search again from this step
+                    _, yaw = self._search_yaw(seq, prep, uls, k, wait_for_travel=False)
+                    self._initialise(kf, seq, prep, uls, k, yaw)
                 log.info("eskf: %s: restarted from ULS at t=%.2f s", seq.name, seq.t[k])
                 diverged, lost_since = False, None
                 record(k, ST_REINIT)
@@ -685,14 +689,16 @@ class ESKF:
             gated = np.arange(len(e)) < n
         return kf.update(H, e, r, gated)
 
-    def _search_yaw(self, seq: Sequence, prep: Prepared, uls, k0: int):
+    def _search_yaw(self, seq: Sequence, prep: Prepared, uls, k0: int, wait_for_travel=True):
         """(start step, yaw) for a start without a yaw from the tags (`InitOptions`): the first
-        start from ``k0`` on whose next ``yaw_search_s`` seconds ULS travels ``min_travel``,
-        and the hypothesis yaw that fits those seconds' ranges best; (None, None) if none."""
+        start from ``k0`` on whose next ``yaw_search_s`` seconds ULS travels ``min_travel``
+        (``wait_for_travel`` False, a restart: ``k0`` itself), and the hypothesis yaw that fits
+        those seconds' ranges best; (None, None) if none."""
         o, t = self.init, seq.t
         planar = seq.meta.planar and seq.meta.height is not None
         ok = np.flatnonzero(uls.valid)
-        while k0 is not None:
+        end = int(np.searchsorted(t, t[k0] + o.yaw_search_s, side="right"))
+        while k0 is not None and wait_for_travel:
             end = int(np.searchsorted(t, t[k0] + o.yaw_search_s, side="right"))
             span = ok[(ok >= k0) & (ok < end)]
             pos = uls.poses[span, :3]
