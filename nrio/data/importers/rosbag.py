@@ -1017,6 +1017,19 @@ def _assemble(bag, topics, used, gt_file, store, cdr: bool) -> _Data:
     )
 
 
+def _same_lengths(bag, topic, spec, lens, other, what: str, key: str) -> None:
+    """A `DataFormatError` naming the first message whose ``key`` array is not as long as its
+    ranges."""
+    bad = other != lens
+    if bad.any():
+        k = int(np.argmax(bad))
+        raise DataFormatError(
+            bag,
+            f"topic {topic!r}: message {k + 1} has {lens[k]} ranges in {spec['range']!r} "
+            f"but {other[k]} {what} in {spec[key]!r}",
+        )
+
+
 def _ranges_of(bag, topic, spec, use, cols, ns):
     """(ns, tag ids, anchor ids, ranges, positions or None) of one range source."""
     scale = float(spec.get("range_scale", 1.0))
@@ -1041,24 +1054,10 @@ def _ranges_of(bag, topic, spec, use, cols, ns):
         anchor = np.tile(np.array(anchor, dtype=object), len(lens))
     else:
         alens, anchor = anchor
-        bad = alens != lens
-        if bad.any():
-            k = int(np.argmax(bad))
-            raise DataFormatError(
-                bag,
-                f"topic {topic!r}: message {k + 1} has {lens[k]} ranges in {spec['range']!r} "
-                f"but {alens[k]} anchor ids in {spec['anchor_id']!r}",
-            )
+        _same_lengths(bag, topic, spec, lens, alens, "anchor ids", "anchor_id")
     if pos is not None:
         plens, pos = pos
-        bad = plens != lens
-        if bad.any():
-            k = int(np.argmax(bad))
-            raise DataFormatError(
-                bag,
-                f"topic {topic!r}: message {k + 1} has {lens[k]} ranges in {spec['range']!r} "
-                f"but {plens[k]} anchor positions in {spec['anchor_position']!r}",
-            )
+        _same_lengths(bag, topic, spec, lens, plens, "anchor positions", "anchor_position")
     if tag is None:
         tag = np.full(len(r), _ids(np.array([spec.get("tag", "0")], dtype=object))[0])
     else:
