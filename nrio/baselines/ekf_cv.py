@@ -29,8 +29,8 @@ filter is the 4-state ``[x, y, v_x, v_y]`` filter, run by the same code.
 
 Initialisation: a Gauss-Newton multilateration of the ranges of the first ``init.window``
 seconds (the latest range of each tag-anchor pair, from the anchors' centroid), sliding forward
-until it has ``init.min_anchors`` anchors and fits them; frames before it are invalid and hold
-its pose. It needs no step with enough ranges, so it works on asynchronous data. Lock-out (the
+until it has ``init.min_anchors`` anchors and fits them; frames before it carry ULS (as the
+ESKF's do, `nrio.baselines.uls.held_steps`), valid where ULS is. It needs no step with enough ranges, so it works on asynchronous data. Lock-out (the
 gate rejected at least ``reinit_fraction`` of the ranges of the last ``reinit_after`` seconds;
 1: every one) or divergence restarts the filter from the same multilateration over the window
 ending at that step; those frames are invalid.
@@ -51,6 +51,7 @@ import numpy as np
 from scipy.stats import chi2
 
 from nrio.baselines.eskf import RANGE_NOISE, RangeNoise, fit_range_noise, range_residuals
+from nrio.baselines.uls import ULS, held_steps
 from nrio.data.sequence import Sequence
 from nrio.data.trajectory import Trajectory
 from nrio.lsq import _frame_jit
@@ -458,13 +459,15 @@ class EKFCV:
             k = k_re
             x, P = state
             out_x[k], out_P[k], status[k] = x, P, ST_REINIT
-        # Before the start: the first estimate, held.
-        out_x[:k_first] = out_x[k_first]
         poses = np.zeros((T, 7))
         poses[:, :3] = out_x[:, :3] - self.body_offset(lever)
         if planar:
             poses[:, 2] = seq.meta.height
         poses[:, 6] = 1.0
+        if k_first:  # before the start: ULS (on held ranges if asynchronous), as the ESKF
+            uls = ULS(residual="range").estimate(held_steps(seq.time_slice(0, k_first + 1)))
+            poses[:k_first, :3] = uls.poses[:k_first, :3]
+            valid[:k_first] = uls.valid[:k_first]
         info = {
             "status": status,
             "num_ranges": np.diff(prep.idx).astype(np.int32),

@@ -44,9 +44,8 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 from scipy.stats import chi2
 
-from nrio.baselines.uls import ULS
+from nrio.baselines.uls import HOLD_S, ULS, held_steps
 from nrio.data.sequence import Sequence
-from nrio.data.steps import ASYNC_FILL, assemble_steps, step_fill
 from nrio.data.trajectory import Trajectory
 from nrio.geometry.poses import tag_positions_w
 from nrio.lsq.bias import PairBias
@@ -529,7 +528,7 @@ class ESKF:
         min_ranges_lockout: int = 4,
         planar_sigma: float = 0.01,
         uls: dict | None = None,
-        uls_hold_s: float = 0.25,
+        uls_hold_s: float = HOLD_S,
         pair_bias: str | None = None,
     ):
         if range_noise not in RANGE_NOISE:
@@ -577,13 +576,6 @@ class ESKF:
             g = float((seq.meta.extra.get("sim") or {}).get("gravity", g))
         return ErrorStateKF(self.imu, g, self.gate_prob, self.huber, self.update)
 
-    def uls_input(self, seq: Sequence) -> Sequence:
-        """The steps ULS starts the filter from: the sequence's own, or for asynchronous ranges
-        each pair's latest range at each step (at most ``uls_hold_s`` old)."""
-        if step_fill(seq.t, seq.mask) >= ASYNC_FILL:
-            return seq
-        return assemble_steps(seq, seq.t, self.uls_hold_s)
-
     # ------------------------------------------------------------------------ estimate
     def estimate(self, seq: Sequence) -> Trajectory:
         if not self.fitted:
@@ -591,7 +583,7 @@ class ESKF:
         if self.pair_bias is not None:
             seq = self.pair_bias.corrected(seq)
         prep = prepare(seq)  # raises ValueError without IMU
-        uls = self.uls.estimate(self.uls_input(seq))
+        uls = self.uls.estimate(held_steps(seq, self.uls_hold_s))
         T = len(seq.t)
         kf = self.make_filter(seq)
         poses = uls.poses.copy()

@@ -6,9 +6,21 @@ import numpy as np
 import torch
 
 from nrio.data.sequence import Sequence
+from nrio.data.steps import ASYNC_FILL, assemble_steps, step_fill
 from nrio.data.trajectory import Trajectory, hold_last_valid
 from nrio.lsq.bias import PairBias
 from nrio.lsq.uls import solve_sequence
+
+HOLD_S = 0.25  # s: held ranges of asynchronous steps for a filter's ULS start (`held_steps`)
+
+
+def held_steps(seq: Sequence, hold_s: float = HOLD_S) -> Sequence:
+    """The steps a filter's ULS start solves: the sequence's own, or for asynchronous ranges
+    (`nrio.data.steps.step_fill` below one half) each pair's latest range at each step, at
+    most ``hold_s`` old (`nrio.data.steps.assemble_steps`)."""
+    if step_fill(seq.t, seq.mask) >= ASYNC_FILL:
+        return seq
+    return assemble_steps(seq, seq.t, hold_s)
 
 
 class ULS:

@@ -19,6 +19,7 @@ from nrio.baselines.ekf_cv import (
     ST_REINIT,
     multilaterate,
 )
+from nrio.baselines.uls import ULS, held_steps
 from nrio.cli.eval import run
 from nrio.config import config_dir
 from nrio.data.folder import write_sequence
@@ -59,10 +60,13 @@ def test_asynchronous_one_tag_converges():
     e = frame_errors(traj, seq)
     assert rmse(e["xy"][v]) < 0.1, rmse(e["xy"][v])
     assert rmse(e["xyz"][v]) < 0.2, rmse(e["xyz"][v])
-    # Frames before the start hold the first estimate; no rotation is estimated.
-    k0 = int(np.argmax(v))
-    assert (traj.info["status"][:k0] == ST_INIT).all()
-    np.testing.assert_array_equal(traj.poses[:k0], np.repeat(traj.poses[k0 : k0 + 1], k0, 0))
+    # Frames before the start carry ULS on the held ranges, valid where ULS is (the very
+    # first step holds one range: invalid); no rotation is estimated.
+    k0 = int(np.argmax(traj.info["status"] != ST_INIT))
+    assert k0 > 1 and not v[0]
+    uls = ULS(residual="range").estimate(held_steps(seq.time_slice(0, k0 + 1)))
+    np.testing.assert_array_equal(traj.poses[:k0, :3], uls.poses[:k0, :3])
+    np.testing.assert_array_equal(v[:k0], uls.valid[:k0])
     assert not traj.rot_valid.any()
     np.testing.assert_array_equal(traj.poses[:, 3:], np.tile([0.0, 0.0, 0.0, 1.0], (len(v), 1)))
     assert np.isnan(e["rot_deg"]).all()
@@ -79,7 +83,7 @@ def test_synchronous_multi_tag_with_learned_noise():
     e = frame_errors(traj, seq)
     assert traj.valid.mean() > 0.95
     assert rmse(e["xy"][traj.valid]) < 0.1, rmse(e["xy"][traj.valid])
-    k0 = int(np.argmax(traj.valid))  # the start: its window's ranges went into the start
+    k0 = int(np.argmax(traj.info["status"] != ST_INIT))  # its window's ranges went into it
     n = traj.info["num_used"] + traj.info["num_rejected"]
     np.testing.assert_array_equal(n[k0 + 1 :], traj.info["num_ranges"][k0 + 1 :])
 
