@@ -30,7 +30,8 @@ filter is the 4-state ``[x, y, v_x, v_y]`` filter, run by the same code.
 Initialisation: a Gauss-Newton multilateration of the ranges of the first ``init.window``
 seconds (the latest range of each tag-anchor pair, from the anchors' centroid), sliding forward
 until it has ``init.min_anchors`` anchors and fits them; frames before it carry ULS (as the
-ESKF's do, `nrio.baselines.uls.held_steps`), valid where ULS is. It needs no step with enough ranges, so it works on asynchronous data. Lock-out (the
+ESKF's do, `nrio.baselines.uls.held_steps`), valid where ULS is. It needs no step with
+enough ranges, so it works on asynchronous data. Lock-out (the
 gate rejected at least ``reinit_fraction`` of the ranges of the last ``reinit_after`` seconds;
 1: every one) or divergence restarts the filter from the same multilateration over the window
 ending at that step; those frames are invalid.
