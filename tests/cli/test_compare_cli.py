@@ -172,8 +172,10 @@ def test_low_valid_rows_are_marked_and_a_missing_rotation_reads_n_a(multirun, tm
     (run_dir / "metrics.json").write_text(json.dumps(metrics))
     compare([multirun], tmp_path / "out", metrics=["ape_xy_rmse", "ape_rot_deg_rmse"])
     wide = pd.read_csv(tmp_path / "out" / "compare.csv")
-    assert wide[wide["method"] == "ug"].iloc[0]["status"].endswith(
-        "estimated < 50 % of frames in 1 run(s)"
+    assert (
+        wide[wide["method"] == "ug"]
+        .iloc[0]["status"]
+        .endswith("estimated < 50 % of frames in 1 run(s)")
     )
     assert wide[wide["method"] == "uls"].iloc[0]["status"] == "estimated < 50 % of frames"
     md = (tmp_path / "out" / "compare.md").read_text()
