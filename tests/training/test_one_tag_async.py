@@ -83,3 +83,45 @@ def test_unassembled_asynchronous_ranges_warn_and_flag(recording, tmp_path, capl
     assert "data.resample_hz" in caplog.text  # the load report names the option
     assert metrics["uls/test/valid_fraction"] == 0.0 and metrics["uls/test/low_valid"] == 1
     assert "estimated only 0.0 %" in caplog.text
+
+
+def test_range_age_input_streams_like_the_offline_pass():
+    """``model.range_age``: the held ranges' ages reach the network alike offline (from
+    `resample`) and online (`Localizer.add`), and they change the estimate."""
+    from hydra.utils import instantiate
+
+    from nrio.data.steps import resample
+    from nrio.localizer import Localizer
+    from nrio.training.online import run_online
+    from nrio.training.prepare import prepare_sequence, step_durations
+
+    raw = round_robin(make_sequence(T=60, seed=4), per_anchor_hz=10.0).time_slice(1, None)
+    steps = resample(raw, hz=10.0, max_age_s=0.15)
+    assert steps.range_age.max() > 0.05
+    with initialize_config_dir(config_dir=config_dir(), version_base="1.3"):
+        cfg = compose("train", overrides=["model=ulsg", "model.range_age=true", "debug=smoke"])
+    model = instantiate(cfg.model)
+    import torch
+
+    torch.manual_seed(0)
+    with torch.no_grad():  # weights that do not start the corrections at zero
+        for w in model.parameters():
+            w.normal_(0.0, 0.1)
+    offline, _ = run_online(model, prepare_sequence(steps, dict(cfg.prior_uls)))
+    loc = Localizer(
+        model,
+        raw.anchors_w,
+        raw.tags_b,
+        uls=dict(cfg.prior_uls),
+        first_step_dt=step_durations(steps.t)[0],
+        resample_hz=10.0,
+        resample_max_age_s=0.15,
+    )
+    out = []
+    for k, t in enumerate(raw.t):
+        out += loc.add(t, raw.ranges[k], raw.mask[k])
+    out += loc.flush()
+    np.testing.assert_allclose(np.array([p for _, p in out]), offline, atol=2e-4)
+    fresh = dataclasses.replace(steps, range_age=None)  # ages 0: another estimate
+    other, _ = run_online(model, prepare_sequence(fresh, dict(cfg.prior_uls)))
+    assert np.abs(other - offline).max() > 1e-4
