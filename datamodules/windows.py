@@ -140,7 +140,7 @@ def collate_windows(items: list[dict[str, Tensor]]) -> dict[str, Tensor]:
         vals = []
         for it in items:
             v = it[key]
-            if key in ("ranges", "mask", "range_age"):  # [K, m, a]
+            if key in ("ranges", "mask"):  # [K, m, a]
                 v = torch.nn.functional.pad(v, (0, A - v.shape[2], 0, M - v.shape[1]))
             elif key == "anchors_w":
                 v = torch.nn.functional.pad(v, (0, 0, 0, A - v.shape[0]))

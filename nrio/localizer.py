@@ -254,11 +254,11 @@ class Localizer:
             self._next_step < t - 1e-9 or (inclusive and self._next_step <= t + 1e-9)
         ):
             s = self._next_step
-            ranges, mask, age = self._hold.step(s)
+            ranges, mask = self._hold.step(s)
             n = int(np.searchsorted(np.asarray(self._imu_t), s, side="right"))
             imu_t, imu = np.asarray(self._imu_t[:n]), np.asarray(self._imu[:n]).reshape(-1, 6)
             del self._imu_t[:n], self._imu[:n]
-            out.append((s, self.step(s, ranges, mask, imu_t=imu_t, imu=imu, range_age=age)))
+            out.append((s, self.step(s, ranges, mask, imu_t=imu_t, imu=imu)))
             self._next_step = round(s * hz + 1) / hz
         return out
 
@@ -271,7 +271,6 @@ class Localizer:
         mask: np.ndarray | None = None,
         imu_t: np.ndarray | None = None,
         imu: np.ndarray | None = None,
-        range_age: np.ndarray | None = None,
     ) -> np.ndarray:
         """The pose [7] (x y z qx qy qz qw, B in W) at time ``t``.
 
@@ -280,8 +279,6 @@ class Localizer:
                 positive ranges).
             imu_t, imu: the IMU samples since the previous step ([n], [n, 6] specific force and
                 rate in B); needed by the IR variants.
-            range_age: [M, A] seconds since each range was measured (`Sequence.range_age`;
-                default 0), read by models with ``range_age``.
         """
         ranges = np.asarray(ranges, dtype=np.float64)
         if mask is None:
@@ -321,9 +318,6 @@ class Localizer:
             n_rot=torch.from_numpy(Rn).to(f)[None],
             ranges=torch.from_numpy(ranges).to(f)[None],
             mask=torch.from_numpy(mask)[None],
-            range_age=torch.from_numpy(
-                np.zeros(shape) if range_age is None else np.asarray(range_age, np.float64)
-            ).to(f)[None],
             uls_pos_w=uls_pose[:, :3].to(f),
             uls_R_w=uls_R,
             uls_valid=uls_valid,

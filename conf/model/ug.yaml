@@ -8,7 +8,6 @@ use_ls: false          # ULSG: add the ULS x, y in N to the body node
 ls_rotation: false     # with use_ls: also the ULS orientation in N (not in the paper)
 prior_residual: false  # add (range predicted from the prior - measured range) to anchor nodes
 prior_gradient: false  # add the Gauss-Newton gradient rows at the prior (residual x Jacobian)
-range_age: false       # add each range's age (s since measured: steps assembled from asynchronous ranges)
 # add to the body node the position step (and its variance) of one Gauss-Newton update of the
 # prior by the step's ranges (fusion.py); range std, Huber threshold and, without the learned
 # gain, the prior's std (m)

@@ -90,9 +90,6 @@ class Sequence:
     gt_t: np.ndarray | None = None  # [G]
     gt: np.ndarray | None = None  # [G, 7] x y z qx qy qz qw, pose of B in W
     meta: Meta = field(default_factory=Meta)
-    # [T, M, A] seconds between a range's measurement and its step (steps assembled from
-    # asynchronous ranges, `nrio.data.steps`); None: every range is measured at its step
-    range_age: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         self.anchors_w = np.asarray(self.anchors_w, dtype=np.float64).reshape(-1, 3)
@@ -119,19 +116,14 @@ class Sequence:
             self.gt_t = np.asarray(self.gt_t, dtype=np.float64).reshape(-1)
             self.gt = np.asarray(self.gt, dtype=np.float64)
             _check_shape("gt", self.gt, (len(self.gt_t), 7))
-        if self.range_age is not None:
-            self.range_age = np.asarray(self.range_age, dtype=np.float64)
-            _check_shape("range_age", self.range_age, (T, M, A))
         self._check_values()
         # Invalid entries carry 0 so that no NaN can leak into arithmetic downstream.
         self.ranges = np.where(self.mask, self.ranges, 0.0)
-        if self.range_age is not None:
-            self.range_age = np.where(self.mask, self.range_age, 0.0)
 
     def _check_values(self) -> None:
         """No NaN/inf where data are used, times strictly increasing, valid ranges positive."""
         where = f"sequence {self.name!r}"
-        for key in ("anchors_w", "tags_b", "t", "imu_t", "imu", "gt_t", "gt", "range_age"):
+        for key in ("anchors_w", "tags_b", "t", "imu_t", "imu", "gt_t", "gt"):
             v = getattr(self, key)
             if v is not None and not np.isfinite(v).all():
                 i = np.unravel_index(int(np.argmax(~np.isfinite(v))), v.shape)
@@ -244,7 +236,6 @@ class Sequence:
             t=t,
             ranges=self.ranges[start:stop],
             mask=self.mask[start:stop],
-            range_age=None if self.range_age is None else self.range_age[start:stop],
             **kw,
         )
 

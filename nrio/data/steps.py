@@ -17,9 +17,7 @@ range is found at every step, and no longer.
 
 `RangeHold` is the streaming form (one range in at a time, one step out on request); `resample`
 and `assemble_steps` are its vectorised form over a whole sequence, and give the same steps
-(tested). Each held range's age (seconds since it was measured) is kept as
-`Sequence.range_age`, an input of the models with ``model.range_age``. The IMU and ground truth
-are left as they are.
+(tested). The IMU and ground truth are left as they are.
 """
 
 from __future__ import annotations
@@ -56,7 +54,6 @@ def assemble_steps(seq: Sequence, t: np.ndarray, max_age_s: float) -> Sequence:
     T, M, A = len(t), seq.num_tags, seq.num_anchors
     ranges = np.zeros((T, M, A))
     mask = np.zeros((T, M, A), dtype=bool)
-    age = np.zeros((T, M, A))
     for i in range(M):
         for j in range(A):
             sel = seq.mask[:, i, j]
@@ -68,8 +65,7 @@ def assemble_steps(seq: Sequence, t: np.ndarray, max_age_s: float) -> Sequence:
             ok[ok] = t[ok] - t_pair[k[ok]] <= max_age_s + 1e-9
             ranges[ok, i, j] = r_pair[k[ok]]
             mask[ok, i, j] = True
-            age[ok, i, j] = t[ok] - t_pair[k[ok]]
-    return dataclasses.replace(seq, t=t, ranges=ranges, mask=mask, range_age=age)
+    return dataclasses.replace(seq, t=t, ranges=ranges, mask=mask)
 
 
 def resample(seq: Sequence, hz: float, max_age_s: float) -> Sequence:
@@ -112,8 +108,7 @@ class RangeHold:
         self.t[mask] = t
         self.r[mask] = np.asarray(ranges, dtype=np.float64)[mask]
 
-    def step(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """The ranges [M, A], mask and ages (s, `Sequence.range_age`) of a step at ``t``
-        (ranges added at or before ``t``)."""
+    def step(self, t: float) -> tuple[np.ndarray, np.ndarray]:
+        """The ranges [M, A] and mask of a step at ``t`` (ranges added at or before ``t``)."""
         mask = (self.t <= t) & (t - self.t <= self.max_age_s + 1e-9)
-        return np.where(mask, self.r, 0.0), mask, np.where(mask, t - self.t, 0.0)
+        return np.where(mask, self.r, 0.0), mask

@@ -50,7 +50,6 @@ STEP_INPUTS = ("n_center", "n_rot", "ranges", "mask", "uls_pos_w", "uls_valid", 
 IMU_INPUTS = ("imu", "imu_dt", "imu_mask", "step_dt")
 STATIC_INPUTS = ("anchors_w", "tags_b", "tag_valid", "planar", "height")
 State = dict[str, Tensor]
-AGE_SCALE = 0.1  # s: the unit of the range_age input
 ANCHOR_DIM, TAG_DIM, POSE_DIM = 4, 3, 9  # anchor (xyz in N, range), tag (xyz in B), pose (xyz, 6-D)
 
 
@@ -70,9 +69,6 @@ class RangingOdometry(nn.Module):
         (ULSG).
     ls_rotation: with ``use_ls``, also add the ULS orientation in N (6-D); the paper gives the
         network the ULS x, y only, which leaves the heading to drift on long online runs.
-    range_age: add to each anchor node the age of its range (seconds since it was measured,
-        `Sequence.range_age`; 0 for synchronous steps), in 0.1 s units: a step assembled from
-        asynchronous ranges holds ranges up to one polling cycle old.
     prior_residual: add to each anchor node the measured range minus the one predicted from
         the prior, and the unit vector from the anchor to the prior's tag position (inputs the
         paper's network has to derive itself; off in the paper-faithful configs).
@@ -195,11 +191,9 @@ class RangingOdometry(nn.Module):
         start_height_prior: bool = False,
         height_prior_tau: float = 0.0,
         height_prior_band: float = 0.0,
-        range_age: bool = False,
     ):
         super().__init__()
         self.name = name
-        self.range_age = bool(range_age)
         self.use_ls = use_ls
         self.ls_rotation = ls_rotation and use_ls
         self.prior_residual = prior_residual
@@ -259,10 +253,7 @@ class RangingOdometry(nn.Module):
         body_dim += 3 * int(self.learned_gain) + 6 * int(self.prior_gn_step)
         graph_kw = {"out_dim": 9} if self.learned_gain else {}
         self.graph_net = graph_net(
-            anchor_dim=ANCHOR_DIM
-            + 4 * int(prior_residual)
-            + 6 * int(prior_gradient)
-            + int(self.range_age),
+            anchor_dim=ANCHOR_DIM + 4 * int(prior_residual) + 6 * int(prior_gradient),
             tag_dim=TAG_DIM,
             body_dim=body_dim,
             **graph_kw,
@@ -343,11 +334,7 @@ class RangingOdometry(nn.Module):
     @property
     def step_inputs(self) -> tuple[str, ...]:
         """The per-step tensors `step` reads (besides the static ones)."""
-        return (
-            STEP_INPUTS
-            + (("range_age",) if self.range_age else ())
-            + (IMU_INPUTS if self.uses_imu else ())
-        )
+        return STEP_INPUTS + (IMU_INPUTS if self.uses_imu else ())
 
     def initial_state(
         self,
@@ -481,13 +468,8 @@ class RangingOdometry(nn.Module):
                 step.clamp(-1.0, 1.0) / self.residual_scale,
                 torch.log(post_var / self.residual_scale**2).clamp(-10.0, 10.0) / 5.0,
             ]
-        feats_m = []
         if self.prior_residual or self.prior_gradient:
-            feats_m = self._prior_features(x, resid, u, R_n)
-        if self.range_age:  # seconds since each held range was measured, in 0.1 s units
-            feats_m.append((x["range_age"] * x["mask"]).clamp(0.0, 1.0)[..., None] / AGE_SCALE)
-        if feats_m:
-            extra = torch.cat(feats_m, dim=-1)
+            extra = torch.cat(self._prior_features(x, resid, u, R_n), dim=-1)
         graph = GRAPH_BUILDERS[layout or self.graph_layout](
             anchors_n / s,
             x["ranges"] / s,
@@ -701,9 +683,8 @@ class RangingOdometry(nn.Module):
         out["anchors_w"] = batch["anchors_w"].gather(1, order[..., None].expand(-1, -1, 3))
         K, M = batch["mask"].shape[1:3]
         idx = order[:, None, None].expand(-1, K, M, -1)
-        for key in ("ranges", "mask", "range_age"):
-            if key in batch:
-                out[key] = batch[key].gather(3, idx)
+        out["ranges"] = batch["ranges"].gather(3, idx)
+        out["mask"] = batch["mask"].gather(3, idx)
         return out
 
     def check_inputs(self, inputs: dict[str, Tensor], where: str = "the batch") -> None:

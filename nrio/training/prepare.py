@@ -17,7 +17,6 @@ STEP_KEYS = (
     "n_rot",
     "ranges",
     "mask",
-    "range_age",
     "uls_pos_w",
     "uls_valid",
     "uls_R_w",
@@ -78,9 +77,6 @@ def prepare_sequence(
         "n_rot": torch.from_numpy(rot),
         "ranges": torch.from_numpy(seq.ranges),
         "mask": torch.from_numpy(seq.mask),
-        "range_age": torch.from_numpy(
-            np.zeros(seq.ranges.shape) if seq.range_age is None else seq.range_age
-        ),
         "uls_pos_w": res.poses[:, :3],
         "uls_valid": res.valid,
         "uls_R_w": roma.unitquat_to_rotmat(res.poses[:, 3:]),

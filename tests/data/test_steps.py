@@ -43,21 +43,16 @@ def test_causal_hold_takes_the_latest_range_within_its_age():
     # at 0.3: anchor 0's 1.0 is 0.3 s old (too old), anchor 1's 2.0 is 0.2 s old
     np.testing.assert_array_equal(out.mask[:, 0], [[0, 1, 0], [1, 0, 1], [1, 0, 1]])
     np.testing.assert_array_equal(out.ranges[1, 0], [3.0, 0.0, 4.0])
-    # each held range's age: at 0.5 s anchor 0's range of 0.35 s and anchor 2's of 0.5 s
-    np.testing.assert_allclose(out.range_age[1, 0], [0.15, 0.0, 0.0], atol=1e-12)
-    np.testing.assert_allclose(out.range_age[2, 0], [0.25, 0.0, 0.1], atol=1e-12)
     # the streaming form gives the same steps
     hold = RangeHold(1, 3, max_age_s=0.25)
     k = 0
-    steps = zip([0.3, 0.5, 0.6], out.ranges, out.mask, out.range_age, strict=True)
-    for ts, want_r, want_m, want_age in steps:
+    for ts, want_r, want_m in zip([0.3, 0.5, 0.6], out.ranges, out.mask, strict=True):
         while k < len(t) and t[k] <= ts:
             hold.add(t[k], ranges[k], mask[k])
             k += 1
-        r, m, age = hold.step(ts)
+        r, m = hold.step(ts)
         np.testing.assert_array_equal(m, want_m)
         np.testing.assert_array_equal(r, want_r)
-        np.testing.assert_allclose(age, want_age, atol=1e-12)
 
 
 def test_round_robin_one_tag_resampled_solves_where_raw_steps_cannot():
