@@ -630,7 +630,7 @@ def compare(
 def _report_markdown(runs, t3, t4, split, metrics, files, base: Path, common) -> str:
     names = ", ".join(METRIC_TITLES.get(m, m) for m in metrics)
     parts = [
-        f"# Comparison of {len(runs)} run(s) in {base}, split `{split}`",
+        f"# Comparison of {len(runs)} run(s) in {os.path.relpath(base)}, split `{split}`",
         "",
         f"APE RMSE [m] ({names}), no alignment: mean ± sample std over the runs (seeds) of each "
         "variant; n counts runs, and for a baseline its distinct results (a deterministic "

@@ -182,6 +182,13 @@ def test_low_valid_rows_are_marked_and_a_missing_rotation_reads_n_a(multirun, tm
     assert "n/a" in md  # no run here scored a rotation
 
 
+def test_the_report_names_the_sweep_relative_to_where_it_runs(multirun, tmp_path, monkeypatch):
+    monkeypatch.chdir(multirun.parent)
+    compare([multirun], tmp_path / "out", plots=False)
+    first = (tmp_path / "out" / "compare.md").read_text().splitlines()[0]
+    assert first == "# Comparison of 6 run(s) in 2024-01-01_00-00-00, split `test`"
+
+
 def test_cli_writes_into_the_multirun_dir(multirun, capsys):
     assert main([str(multirun), "--no-plots", "--metrics", "ape_xy_rmse"]) == 0
     assert (multirun / "compare.md").is_file() and (multirun / "compare.csv").is_file()
