@@ -66,13 +66,15 @@ CHECKPOINT_KEY = "nrio"  # what NRIOModule adds to its checkpoints: the model's 
 
 def load_model(path: str | Path) -> tuple[RangingOdometry, dict]:
     """The trained model of a checkpoint written by ``nrio-train`` and its saved config."""
+    from nrio.training.checkpoint_io import CorruptCheckpointError, load_checkpoint
+
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"checkpoint {path} does not exist")
     try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=False)
-    except Exception as e:  # truncated or not a checkpoint at all
-        raise ValueError(f"checkpoint {path} cannot be read ({type(e).__name__}: {e})") from e
+        ckpt = load_checkpoint(path)  # as data: a checkpoint that could run code is refused
+    except CorruptCheckpointError as e:  # truncated, not a checkpoint, or unsafe
+        raise ValueError(f"checkpoint {path} cannot be read: {e}") from e
     info = ckpt.get(CHECKPOINT_KEY) if isinstance(ckpt, dict) else None
     if not info or "model" not in info:
         raise ValueError(

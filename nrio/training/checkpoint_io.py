@@ -18,6 +18,8 @@ from __future__ import annotations
 import io
 import logging
 import os
+import pickle
+import re
 import shutil
 import tempfile
 from pathlib import Path
@@ -38,6 +40,20 @@ class CorruptCheckpointError(RuntimeError):
         self.path = str(path)
         self.reason = reason
         super().__init__(f"{self.path}: corrupt or truncated checkpoint ({reason})")
+
+
+class UnsafeCheckpointError(CorruptCheckpointError):
+    """A checkpoint holds Python objects beyond tensors and plain data: loading it could run
+    code, so it is refused (checkpoints load with ``torch.load(weights_only=True)``)."""
+
+    def __init__(self, path: str | Path, reason: str):
+        self.path = str(path)
+        self.reason = reason
+        RuntimeError.__init__(
+            self,
+            f"{self.path}: refused to load: the checkpoint holds Python objects beyond tensors "
+            f"and plain data, which could run code ({reason}); nrio's own checkpoints hold none",
+        )
 
 
 def atomic_write_bytes(path: str | Path, data: bytes, keep_previous: bool = False) -> Path:
@@ -105,14 +121,17 @@ class AtomicCheckpointIO(TorchCheckpointIO):
         Path(str(path) + PREV_SUFFIX).unlink(missing_ok=True)
 
 
-def load_checkpoint(path: str | Path, map_location="cpu", weights_only: bool | None = False):
-    """Load one checkpoint; a corrupt or truncated file raises `CorruptCheckpointError`.
+def load_checkpoint(path: str | Path, map_location="cpu", weights_only: bool | None = True):
+    """Load one checkpoint as data (``weights_only``: tensors, containers and plain values,
+    never code); a corrupt or truncated file raises `CorruptCheckpointError`.
 
     Raises:
         FileNotFoundError: if ``path`` does not exist.
+        UnsafeCheckpointError: naming the file, if it holds other Python objects.
         CorruptCheckpointError: naming the file, if it cannot be loaded or is not a Lightning
             checkpoint (a dict with a ``state_dict``).
     """
+    weights_only = True if weights_only is None else weights_only
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"checkpoint not found: {path}")
@@ -120,6 +139,11 @@ def load_checkpoint(path: str | Path, map_location="cpu", weights_only: bool | N
         raise CorruptCheckpointError(path, "empty file")
     try:
         ckpt = torch.load(path, map_location=map_location, weights_only=weights_only)
+    except pickle.UnpicklingError as e:
+        found = re.search(r"Unsupported global: GLOBAL (\S+)", str(e))
+        if weights_only and found:  # a class or function of its own: it could run code
+            raise UnsafeCheckpointError(path, f"it refers to {found.group(1)}") from None
+        raise CorruptCheckpointError(path, f"{type(e).__name__}: {e}") from e
     except Exception as e:  # zip/pickle/EOF errors all mean the same thing here
         raise CorruptCheckpointError(path, f"{type(e).__name__}: {e}") from e
     if not isinstance(ckpt, dict) or "state_dict" not in ckpt:

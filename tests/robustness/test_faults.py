@@ -234,3 +234,31 @@ def test_guard_in_training_aborts_after_consecutive_nans(tmp_path):
     module = _Tiny(nan_steps=set(range(100)), guard=NonFiniteGuard(3))
     with pytest.raises(FloatingPointError, match="in a row"):
         _trainer(tmp_path, epochs=1).fit(module, _loader())
+
+
+class _Payload:
+    """An object whose unpickling would run code (here: create a file)."""
+
+    def __init__(self, marker: str):
+        self.marker = marker
+
+    def __reduce__(self):
+        return (Path.touch, (Path(self.marker),))
+
+
+def test_a_checkpoint_carrying_code_is_refused_not_run(tmp_path):
+    from nrio.localizer import load_model
+    from nrio.training.checkpoint_io import UnsafeCheckpointError
+
+    marker = tmp_path / "payload_ran"
+    p = tmp_path / "shared.ckpt"
+    torch.save({"state_dict": {}, "nrio": {"model": {}}, "extra": _Payload(str(marker))}, p)
+    with pytest.raises(UnsafeCheckpointError) as e:
+        load_checkpoint(p)
+    assert str(p) in str(e.value) and "refused to load" in str(e.value)
+    with pytest.raises(ValueError, match="refused to load"):
+        load_model(p)  # the Localizer's and nrio-predict's loader
+    assert not marker.exists()  # nothing of the payload ran
+    # the same file through a loader that trusts it would run the payload
+    torch.load(p, weights_only=False)
+    assert marker.exists()
