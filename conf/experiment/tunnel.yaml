@@ -32,7 +32,7 @@ augment:
   # windows last 10 s (3 s with 1-2 anchors) and in sparse stretches leave 1-2 for all of it;
   # 2-5 s outages with 0.5-1.5 s of 1-2 anchors (until session 8) let the IR variants' error grow
   # to metres there. Decided on 8 val flights no run had seen (rule 10 of
-  # docs/results/decision_rules_session8.md: IR-ULSG's mean xyz in the missing-anchor windows
+  # docs/results/log/decisions-2026-12-13c.md: IR-ULSG's mean xyz in the missing-anchor windows
   # 1.950 -> 1.284 m, mean xyz 0.846 -> 0.669 m).
   anchor_outage: {p: 0.5, steps: [30, 60], fraction: 0.5, p_few: 0.5, few_steps: [10, 30]}
 prior_uls:
