@@ -6,8 +6,8 @@
 # (fusion.py, correction_gain), the start's height fused with the train flights' heights
 # (fusion.py, start_height_prior), and the body node given one Gauss-Newton update of the
 # prior by the step's ranges (fusion.py, prior_gn_step). Decided on the 8 outdoor decision
-# flights, rules 15, 17, 21, 23, 25, 28 and 30 of docs/results/log/decisions-2026-12-14a.md to
-# docs/results/log/decisions-2026-12-18a.md: IR-ULSG mean xyz 0.319 m (the paper's graph rotation, raw ranges) -> 0.269
+# flights (docs/results/log/decisions-2026-12-14a.md to
+# docs/results/log/decisions-2026-12-18a.md): IR-ULSG mean xyz 0.319 m (the paper's graph rotation, raw ranges) -> 0.269
 # (yaw step) -> 0.267 m (ranges corrected per pair); then, re-trained on another machine,
 # 0.318 -> 0.293 m with the learned gain -> 0.216 m with the height prior -> 0.196 m with a ULS
 # start std of 2 m (30 m out a ULS height is off by more than 1 m) -> 0.200 m compiled -> 0.180
