@@ -10,9 +10,8 @@ latency: `nrio.localizer.Localizer.step` (batch 1, one thread, after 100 warm-up
     4 tags (the simulated tunnel, every tag ranging the 9 anchors nearest to the body). A
     "before" row per variant runs the previous code path (PyG modules, batched torch ULS).
     Targets: p50 <= 2 ms (UG, ULSG), <= 3 ms (IR-ULSG).
-throughput: training steps (`NRIOModule.augmented`: the augmentations, and the ULS re-solve
-    where `module.resolve_augmented_uls` is on, off by default; + forward + loss + backward +
-    AdamW step) on the default
+throughput: training steps (`NRIOModule.augmented`: the augmentations; + forward + loss +
+    backward + AdamW step) on the default
     windows of ULSG / experiment=indoor (real indoor data) and IR-ULSG / experiment=tunnel
     (sim_tunnel, generated and cached on first use), two threads; time steps per second
     counted as windows x window length, and the time of one epoch of the training windows.

@@ -46,10 +46,7 @@ module:                  # nrio.training.module.NRIOModule
   init_tilt_sigma_deg: 0.0   # roll/pitch noise on the start (6-DoF scenes)
   init_vel_sigma: 0.1    # m/s, noise on the ground-truth start velocity (IR variants)
   init_uls_prob: 0.3     # probability of starting a window from its ULS pose instead
-  init_yaw_lost_prob: 0.0  # probability of starting a window with a random heading instead
   tbptt: null            # truncated BPTT length in steps (null: whole window)
-  process_noise_lr_scale: 1.0  # learning-rate factor of the learned gain's process noise (module.py)
-  resolve_augmented_uls: false  # ULS solved again where an augmentation dropped ranges
   compile: false         # the training step through torch.compile (docs/training.md, Compiling)
   compile_backend: inductor
 augment:

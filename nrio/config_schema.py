@@ -63,10 +63,8 @@ CHECKS: dict[str, dict[str, tuple]] = {
         "init_yaw_sigma_deg": _NONNEG,
         "init_tilt_sigma_deg": _NONNEG,
         "init_uls_prob": _PROB,
-        "init_yaw_lost_prob": _PROB,
         "init_vel_sigma": _NONNEG,
         "tbptt": _POSITIVE,
-        "process_noise_lr_scale": _POSITIVE,
     },
     "augment.anchor_dropout": {"p": _PROB, "p_measurement": _PROB},
     "augment.anchor_outage": {

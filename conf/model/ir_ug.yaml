@@ -18,7 +18,6 @@ rotation_correction: ${oc.select:ir_rotation_correction,graph}
 heading_gain: 0.05      # fraction of the per-frame yaw step applied per step
 heading_huber: 0.3      # m, range residuals beyond it are down-weighted
 max_heading_step: 0.02  # rad, bound on one step's turn
-tilt_gain: 0.0          # > 0: roll / pitch levelled toward the specific force each step (fusion.py)
 # correction_gain=learned: a Kalman-like gain per axis applies the graph's translation, from the
 # prior's variance (carried, grown by a learned process noise) and the graph's own variance of
 # its correction (fusion.py); full (the paper's) applies it whole

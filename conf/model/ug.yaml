@@ -7,7 +7,6 @@ name: ug
 use_ls: false          # ULSG: add the ULS x, y in N to the body node
 ls_rotation: false     # with use_ls: also the ULS orientation in N (not in the paper)
 prior_residual: false  # add (range predicted from the prior - measured range) to anchor nodes
-prior_gradient: false  # add the Gauss-Newton gradient rows at the prior (residual x Jacobian)
 # add to the body node the position step (and its variance) of one Gauss-Newton update of the
 # prior by the step's ranges (fusion.py); range std, Huber threshold and, without the learned
 # gain, the prior's std (m)
@@ -21,10 +20,5 @@ graph_layout: auto     # dense | sparse | auto | padded: how step graphs reach t
 # true: the start's height is fused with the train flights' heights (mean, std; fitted by
 # nrio-train, carried in the checkpoint; fusion.py); a ULS height far out is metres off
 start_height_prior: false
-# IR variants, seconds (0: off): each step pulls the height toward the train flights' mean by
-# step_dt / tau, a complementary filter with the IMU (fusion.py; docs/simulator.md on the tunnel)
-height_prior_tau: 0.0
-# in stds of the train flights' heights (0: none): the pull acts only beyond mean ± band·std
-height_prior_band: 0.0
 rotation_correction: graph  # graph | none | ranging (IR variants: the IR's gyro alone, or with a yaw
                             # step from the tags' lever arms; fusion.py)

@@ -72,13 +72,6 @@ class RangingOdometry(nn.Module):
     prior_residual: add to each anchor node the measured range minus the one predicted from
         the prior, and the unit vector from the anchor to the prior's tag position (inputs the
         paper's network has to derive itself; off in the paper-faithful configs).
-    prior_gradient: add to each anchor node the rows of the Gauss-Newton gradient at the prior:
-        the range residual times the range's Jacobian in position (the anchor-to-tag unit
-        vector u, in N) and in the body-frame rotation (t x R^T u / |t|, t the tag's lever
-        arm), 6 numbers in residual units. An attention-weighted sum of them is a weighted
-        J^T r, so a correction of the heading is a linear function of what the graph pools;
-        from ``prior_residual``'s inputs the network would have to learn the cross product
-        of the rotated lever arm with u itself.
     prior_gn_step: add to the body node the position step of one Gauss-Newton (Kalman)
         update of the prior by this step's ranges, in N: ``(J^T W J + Lambda)^-1 J^T W r``
         with J the anchor-to-tag unit vectors at the prior, r the range residuals, W Huber
@@ -131,24 +124,9 @@ class RangingOdometry(nn.Module):
         and the prior's, and with ``learned`` P's z starts at the fused variance. Far outside
         the anchors' hull a ULS height is metres off, further than the flights' heights
         spread; the bound of `nrio.sim.report` starts from the same prior.
-    height_prior_tau: seconds; 0 (default): off. IR variants: each step pulls the estimate's
-        height toward the train flights' mean height (the prior of ``start_height_prior``,
-        `set_start_height`) by the fraction step_dt / ``height_prior_tau``, a complementary
-        filter: the IMU's vertical motion on shorter time scales, the flights' mean on longer
-        ones. The pull is part of the step's correction, so the velocity and bias states see
-        it. Where a frame's ranges do not fix the height (the tunnel's anchors at one height:
-        docs/simulator.md) nothing else bounds the vertical channel of the IMU's integration.
-    height_prior_band: in stds of the train flights' heights; 0 (default): the pull acts on
-        the whole offset from their mean. Else only on the part beyond the band: within
-        mean ± band·std the height is the IMU's and the graph's alone, the pull a soft wall
-        at the heights the flights never reach (a tunnel's floor and ceiling).
     heading_gain: fraction of the per-frame yaw step applied per step (``ranging``).
     heading_huber: metres; range residuals beyond it are down-weighted (NLOS, multipath).
-    max_heading_step: bound (rad) on one step's ``ranging`` turn (and ``tilt_gain``'s).
-    tilt_gain: IR variants; 0 (default): off. Else each step turns roll and pitch by this
-        fraction of the angle between the step's mean specific force (rotated to W) and the
-        carried velocity's change plus gravity, the levelling of a complementary filter: the
-        IR's gyro, learned correction or not, leaves the tilt to drift (docs/results/README.md).
+    max_heading_step: bound (rad) on one step's ``ranging`` turn.
     graph_layout: how a step's graphs reach the graph network: ``dense`` (padded tensors,
         `nrio.graphs.builder.DenseGraphs`: masked softmaxes, no scatter), ``sparse``
         (`torch_geometric` `HeteroData`), ``auto`` (default: dense where at least half of the
@@ -168,7 +146,6 @@ class RangingOdometry(nn.Module):
         use_ls: bool = False,
         ls_rotation: bool = False,
         prior_residual: bool = False,
-        prior_gradient: bool = False,
         prior_gn_step: bool = False,
         gn_range_sigma: float = 0.1,
         gn_huber: float = 0.3,
@@ -184,20 +161,16 @@ class RangingOdometry(nn.Module):
         heading_gain: float = 0.05,
         heading_huber: float = 0.3,
         max_heading_step: float = 0.02,
-        tilt_gain: float = 0.0,
         correction_gain: str = "full",
         process_noise: float = 0.1,
         start_pos_sigma: float = 1.0,
         start_height_prior: bool = False,
-        height_prior_tau: float = 0.0,
-        height_prior_band: float = 0.0,
     ):
         super().__init__()
         self.name = name
         self.use_ls = use_ls
         self.ls_rotation = ls_rotation and use_ls
         self.prior_residual = prior_residual
-        self.prior_gradient = prior_gradient
         self.prior_gn_step = bool(prior_gn_step)
         if not (gn_range_sigma > 0 and gn_huber > 0 and gn_prior_sigma > 0):
             raise ValueError(
@@ -229,31 +202,13 @@ class RangingOdometry(nn.Module):
             )
         self.start_pos_sigma = float(start_pos_sigma)
         self.start_height_prior = bool(start_height_prior)
-        if not height_prior_tau >= 0:
-            raise ValueError(f"height_prior_tau must be >= 0 (0: off), not {height_prior_tau!r}")
-        if height_prior_tau and inertial is None:
-            raise ValueError(
-                f"model {name}: height_prior_tau needs an IMU variant (ir_ug, ir_ulsg): the "
-                "height between the prior's pulls is the IMU's"
-            )
-        self.height_prior_tau = float(height_prior_tau)
-        if not height_prior_band >= 0:
-            raise ValueError(
-                f"height_prior_band must be >= 0 (0: no band), not {height_prior_band!r}"
-            )
-        if height_prior_band and not height_prior_tau:
-            raise ValueError(
-                f"model {name}: height_prior_band={height_prior_band!r} needs "
-                "height_prior_tau > 0 (the band is where that pull does not act)"
-            )
-        self.height_prior_band = float(height_prior_band)
-        if self.uses_height_prior:  # (mean, std) of the train flights' heights, in W (m)
+        if self.start_height_prior:  # (mean, std) of the train flights' heights, in W (m)
             self.register_buffer("start_height", torch.full((2,), float("nan")))
         body_dim = POSE_DIM + (5 if use_ls else 0) + (6 if self.ls_rotation else 0) + feat_dim
         body_dim += 3 * int(self.learned_gain) + 6 * int(self.prior_gn_step)
         graph_kw = {"out_dim": 9} if self.learned_gain else {}
         self.graph_net = graph_net(
-            anchor_dim=ANCHOR_DIM + 4 * int(prior_residual) + 6 * int(prior_gradient),
+            anchor_dim=ANCHOR_DIM + 4 * int(prior_residual),
             tag_dim=TAG_DIM,
             body_dim=body_dim,
             **graph_kw,
@@ -272,11 +227,6 @@ class RangingOdometry(nn.Module):
             raise ValueError(f"heading_gain must be in (0, 1], not {heading_gain!r}")
         self.heading_gain, self.heading_huber = float(heading_gain), float(heading_huber)
         self.max_heading_step = float(max_heading_step)
-        if not 0 <= tilt_gain <= 1:
-            raise ValueError(f"tilt_gain must be in [0, 1], not {tilt_gain!r}")
-        if tilt_gain and inertial is None:
-            raise ValueError(f"model {name}: tilt_gain needs an IMU variant (ir_ug, ir_ulsg)")
-        self.tilt_gain = float(tilt_gain)
         if inertial is not None:
             self.velocity_gain_logit = nn.Parameter(_logit(velocity_gain).expand(3).clone())
             self.bias_gain_logit = nn.Parameter(_logit(bias_gain).expand(3).clone())
@@ -285,19 +235,10 @@ class RangingOdometry(nn.Module):
     def uses_imu(self) -> bool:
         return self.inertial is not None
 
-    @property
-    def uses_height_prior(self) -> bool:
-        """Whether the model reads the train flights' heights (`set_start_height`)."""
-        return self.start_height_prior or self.height_prior_tau > 0
-
     def set_start_height(self, mean: float, std: float) -> None:
-        """The height prior of ``start_height_prior`` and ``height_prior_tau`` (m, in W): the
-        train flights' heights."""
-        if not self.uses_height_prior:
-            raise ValueError(
-                f"model {self.name}: set_start_height needs start_height_prior=true or "
-                "height_prior_tau > 0"
-            )
+        """The height prior of ``start_height_prior`` (m, in W): the train flights' heights."""
+        if not self.start_height_prior:
+            raise ValueError(f"model {self.name}: set_start_height needs start_height_prior=true")
         if not (math.isfinite(mean) and math.isfinite(std) and std > 0):
             raise ValueError(
                 f"start height prior: mean {mean!r} and std {std!r} must be finite, the std > 0"
@@ -363,8 +304,6 @@ class RangingOdometry(nn.Module):
         pos_var = (pos_sigma.to(p_w.dtype) ** 2)[:, None].expand_as(p_w).clone()
         if self.start_height_prior:
             p_w, pos_var = self._with_height_prior(p_w, pos_var)
-        elif self.uses_height_prior:
-            self._height_prior()  # set, or a clear error before any step
         state = {"p": p_w, "R": R_w}
         if self.uses_imu:
             state["v"] = torch.zeros_like(p_w) if v_w is None else v_w
@@ -459,7 +398,7 @@ class RangingOdometry(nn.Module):
                 body.append(rotmat_to_6d(rotations_w_to_n(x["uls_R_w"], Rn)) * valid)
         body += feats
         extra = None
-        if self.prior_residual or self.prior_gradient or self.prior_gn_step:
+        if self.prior_residual or self.prior_gn_step:
             resid, u = self._prior_geometry(x, p_n, R_n, anchors_n)  # once for both uses
         if self.prior_gn_step:
             var = P if self.learned_gain else torch.full_like(p_n, self.gn_prior_sigma**2)
@@ -468,8 +407,8 @@ class RangingOdometry(nn.Module):
                 step.clamp(-1.0, 1.0) / self.residual_scale,
                 torch.log(post_var / self.residual_scale**2).clamp(-10.0, 10.0) / 5.0,
             ]
-        if self.prior_residual or self.prior_gradient:
-            extra = torch.cat(self._prior_features(x, resid, u, R_n), dim=-1)
+        if self.prior_residual:  # per measurement: the residual and direction at the prior
+            extra = torch.cat([resid.clamp(-1.0, 1.0)[..., None] / self.residual_scale, u], -1)
         graph = GRAPH_BUILDERS[layout or self.graph_layout](
             anchors_n / s,
             x["ranges"] / s,
@@ -493,14 +432,6 @@ class RangingOdometry(nn.Module):
         R_new_n = R_n @ dR
         p_new_w = points_n_to_w(p_new_n, c, Rn)
         R_new_w = Rn @ R_new_n
-        if self.height_prior_tau > 0:  # toward the flights' mean height (complementary filter)
-            pull = (x["step_dt"].clamp_min(0) / self.height_prior_tau).clamp(max=1.0)
-            off = self.start_height[0] - p_new_w[:, 2]
-            if self.height_prior_band > 0:  # only the part of the offset beyond the band
-                band = self.height_prior_band * self.start_height[1]
-                off = torch.sign(off) * (off.abs() - band).clamp_min(0.0)
-            z = p_new_w[:, 2] + pull * off
-            p_new_w = torch.cat([p_new_w[:, :2], z[:, None]], dim=-1)
         # Planar sequences: the body stays level at its known height.
         planar = x["planar"][:, None]
         p_new_w = torch.where(
@@ -523,9 +454,6 @@ class RangingOdometry(nn.Module):
             new_state["h"] = ir["h"]
             if self.learned_gain:
                 new_state["P"] = P
-            if self.tilt_gain > 0:
-                R_new_w = self._level(x, R_new_w, (new_state["v"] - state["v"]) / dt) @ R_new_w
-                new_state["R"] = R_new_w
         outputs.update(
             p_w=p_new_w,
             R_w=R_new_w,
@@ -533,20 +461,6 @@ class RangingOdometry(nn.Module):
             R_n=rotations_w_to_n(R_new_w, Rn),
         )
         return new_state, outputs
-
-    def _level(self, x: dict[str, Tensor], R_w: Tensor, accel_w: Tensor) -> Tensor:
-        """[B,3,3] the ``tilt_gain`` turn in W: the step's mean specific force, rotated to W,
-        turned toward ``accel_w + g`` (``accel_w``: the change of the carried velocity, which the
-        graph keeps on the truth, so over the gain's time constant it averages to the true
-        acceleration). Its axis is horizontal: it corrects roll and pitch, never the yaw."""
-        f_w = (R_w @ self.mean_specific_force(x["imu"], x["imu_mask"])[..., None])[..., 0]
-        target = accel_w + accel_w.new_tensor([0.0, 0.0, self.inertial.gravity])
-        axis = torch.linalg.cross(f_w, target)
-        axis = axis / (f_w.norm(dim=-1) * target.norm(dim=-1)).clamp_min(1e-6)[:, None]  # sin
-        turn = self.tilt_gain * axis
-        norm = turn.norm(dim=-1, keepdim=True)
-        turn = turn * (self.max_heading_step / norm.clamp_min(self.max_heading_step))
-        return roma.rotvec_to_rotmat(turn)
 
     def _ranging_yaw_step(self, x: dict[str, Tensor], p_w: Tensor, R_w: Tensor) -> Tensor:
         """[B] the ``ranging`` turn (rad about W's z) at the pose (p_w, R_w).
@@ -598,23 +512,6 @@ class RangingOdometry(nn.Module):
         g = ((u * w) * r.flatten(1)[..., None]).sum(1)  # [B,3]
         H_inv = torch.linalg.inv(H)
         return (H_inv @ g[..., None])[..., 0], torch.diagonal(H_inv, dim1=-2, dim2=-1)
-
-    def _prior_features(
-        self, x: dict[str, Tensor], resid: Tensor, u: Tensor, R_n: Tensor
-    ) -> list[Tensor]:
-        """Per-measurement [B,M,A,*] inputs of a Gauss-Newton step at the prior (in N), from
-        its residuals and unit vectors (`_prior_geometry`)."""
-        tags_b = x["tags_b"]
-        resid = resid.clamp(-1.0, 1.0)[..., None] / self.residual_scale
-        feats = [resid, u] if self.prior_residual else []
-        if self.prior_gradient:
-            # d range / d body-frame rotation vector: t x (R^T u), per unit of lever arm
-            u_b = (u[..., None, :] @ R_n[:, None, None])[..., 0, :]  # R^T u, [B,M,A,3]
-            t = tags_b[:, :, None].expand_as(u_b)
-            lever = tags_b.norm(dim=-1).clamp_min(1e-3)[..., None, None]  # [B,M,1,1]
-            j_rot = torch.linalg.cross(t, u_b) / lever
-            feats += [resid * u, resid * j_rot]
-        return feats
 
     @staticmethod
     def mean_specific_force(imu: Tensor, imu_mask: Tensor) -> Tensor:

@@ -18,7 +18,6 @@ from nrio.geometry.rotations import level_with_gravity
 from nrio.models.fusion import RangingOdometry
 from nrio.training.guards import NonFiniteGuard
 from nrio.training.losses import CombinedLoss
-from nrio.training.prepare import resolve_uls
 
 CXX_COMPILERS = ("c++", "g++", "clang++")
 
@@ -54,23 +53,9 @@ class NRIOModule(L.LightningModule):
         init_tilt_sigma_deg: std (degrees) of roll and pitch noise on that start pose (6-DoF
             sequences only).
         init_uls_prob: probability that a training window starts from its ULS pose instead.
-        init_yaw_lost_prob: probability that a training window starts with a uniformly random
-            heading instead (a lost heading, which the model must find again from the ranges:
-            without such windows a heading error beyond the training noise can grow into a
-            lasting 180-degree flip on a long online run).
         init_vel_sigma: std (m/s) of the noise on the ground-truth start velocity of a training
             window (IR variants; validation windows start at rest, like an online run).
         tbptt: truncated back-propagation length (steps; None = the whole window).
-        process_noise_lr_scale: learning-rate factor of the learned gain's process noise
-            (``model.correction_gain=learned``), which is also kept out of weight decay: three
-            scalars that set the filter's time constant, which the networks' rate moves too
-            slowly (30 outdoor epochs at 1e-3 moved them from 0.1 to 0.083-0.097 m^2/s, every
-            seed the same way). 1: the networks' rate.
-        resolve_augmented_uls: solve the ULS prior again on the steps whose anchors or
-            measurements an augmentation dropped (`nrio.training.prepare.resolve_uls`, with the
-            options ``config["prior_uls"]``): every step for the variants that read ULS, the
-            first step (a window's possible start) for the others. Off: such steps keep the
-            prior solved from the full ranges, which the network never meets at test time.
         compile: run the training windows' steps through `torch.compile` (one compiled
             `RangingOdometry.step`, reused by every step of every batch: the per-step glue of
             small ops fused into a few kernels; docs/training.md, Compiling). The compiled step
@@ -96,11 +81,8 @@ class NRIOModule(L.LightningModule):
         init_yaw_sigma_deg: float = 3.0,
         init_tilt_sigma_deg: float = 0.0,
         init_uls_prob: float = 0.3,
-        init_yaw_lost_prob: float = 0.0,
         init_vel_sigma: float = 0.1,
         tbptt: int | None = None,
-        process_noise_lr_scale: float = 1.0,
-        resolve_augmented_uls: bool = False,
         compile: bool = False,
         compile_backend: str = "inductor",
         config: dict | None = None,
@@ -115,11 +97,8 @@ class NRIOModule(L.LightningModule):
         self.init_yaw_sigma = math.radians(init_yaw_sigma_deg)
         self.init_tilt_sigma = math.radians(init_tilt_sigma_deg)
         self.init_uls_prob = init_uls_prob
-        self.init_yaw_lost_prob = init_yaw_lost_prob
         self.init_vel_sigma = init_vel_sigma
         self.tbptt = tbptt
-        self.process_noise_lr_scale = float(process_noise_lr_scale)
-        self.resolve_augmented_uls = resolve_augmented_uls
         self.compile = bool(compile)
         self.compile_backend = str(compile_backend)
         self._compiled_step = None  # built on the first training batch (`training_step_fn`)
@@ -166,10 +145,6 @@ class NRIOModule(L.LightningModule):
         rotvec = torch.randn(B, 3, dtype=p_gt.dtype, device=p_gt.device)
         tilt = torch.where(batch["planar"], 0.0, self.init_tilt_sigma)[:, None]
         rotvec = rotvec * torch.cat([tilt, tilt, torch.full_like(tilt, self.init_yaw_sigma)], -1)
-        if self.init_yaw_lost_prob > 0:  # (no extra draws otherwise: seeds reproduce old runs)
-            lost = torch.rand(B, device=p_gt.device) < self.init_yaw_lost_prob
-            yaw = (torch.rand(B, dtype=p_gt.dtype, device=p_gt.device) * 2 - 1) * math.pi
-            rotvec[:, 2] = torch.where(lost, yaw, rotvec[:, 2])
         dR = roma.rotvec_to_rotmat(rotvec)
         p0, R0 = p_gt + noise_p, dR @ R_gt
         use_uls = uls_ok & (torch.rand(B, device=p_gt.device) < self.init_uls_prob)
@@ -180,16 +155,10 @@ class NRIOModule(L.LightningModule):
         )
 
     def augmented(self, batch: dict[str, Tensor]) -> dict[str, Tensor]:
-        """The training augmentations applied to ``batch``, its ULS prior solved again where
-        they dropped ranges (``resolve_augmented_uls``)."""
-        mask = batch["mask"]
+        """The training augmentations applied to ``batch`` (the ULS prior keeps the values
+        solved from the full ranges)."""
         for aug in self.augment:
             batch = aug(batch)
-        if self.resolve_augmented_uls and self.augment and "seq_index" in batch:
-            changed = (batch["mask"] != mask).flatten(2).any(-1)  # [B,K]
-            if not self.model.use_ls:  # only a window's start reads the prior
-                changed[:, 1:] = False
-            batch = resolve_uls(batch, changed, self.config.get("prior_uls"))
         return batch
 
     def training_step_fn(self):
@@ -289,22 +258,16 @@ class NRIOModule(L.LightningModule):
 
     def parameter_groups(self) -> list[dict]:
         """The optimizer's parameter groups: every parameter, and with the learned gain its
-        process noise apart (``lr_scale``: its factor on the optimizer's rate; no decay)."""
+        process noise apart, without weight decay (three scalars that set the filter's time
+        constant, not weights to shrink)."""
         if not self.model.learned_gain:
             return [{"params": list(self.parameters())}]
         noise = self.model.process_noise_raw
         rest = [p for p in self.parameters() if p is not noise]
-        return [
-            {"params": rest},
-            {"params": [noise], "weight_decay": 0.0, "lr_scale": self.process_noise_lr_scale},
-        ]
+        return [{"params": rest}, {"params": [noise], "weight_decay": 0.0}]
 
     def configure_optimizers(self):
-        groups = self.parameter_groups()
-        scales = [g.pop("lr_scale", 1.0) for g in groups]
-        opt = self.optimizer_factory(params=groups)
-        for group, scale in zip(opt.param_groups, scales, strict=True):
-            group["lr"] = group["lr"] * scale
+        opt = self.optimizer_factory(params=self.parameter_groups())
         if self.scheduler_factory is None:
             return opt
         return {

@@ -10,7 +10,7 @@ from torch import Tensor
 from nrio.data.sequence import Sequence
 from nrio.geometry.nominal import nominal_frames
 from nrio.lsq.bias import PairBias
-from nrio.lsq.uls import rotation_observable, solve_poses, solve_sequence
+from nrio.lsq.uls import rotation_observable, solve_sequence
 
 STEP_KEYS = (
     "n_center",
@@ -99,59 +99,6 @@ def prepare_sequence(
         out["gt_R_w"] = roma.unitquat_to_rotmat(torch.from_numpy(gt[:, 3:]))
         out["gt_v_w"] = torch.from_numpy(gt_velocity(seq))
     return {k: (v.to(dtype) if v.is_floating_point() else v) for k, v in out.items()}
-
-
-def resolve_uls(batch: dict[str, Tensor], frames: Tensor, uls: dict | None = None) -> dict:
-    """The batch with the ULS prior of ``frames`` [B, K] solved again from its ranges and mask.
-
-    Training augmentations drop anchors or measurements after `prepare_sequence` solved the
-    prior from the sequence's full ranges; without this, a network would read in training a
-    ULS pose that had every anchor while its ranges miss half of them, and at test time (where
-    ULS sees the same ranges as the network) it would meet a poorer or invalid one. Windows are
-    grouped by installation (unpadded anchors, tags, planar height, side prior); each group is
-    one `solve_poses` call with the options ``uls`` of `prepare_sequence`.
-    """
-    if not bool(frames.any()):
-        return batch
-    out = dict(batch)
-    batch = {k: v.cpu() for k, v in batch.items()}  # solve_poses runs on the CPU
-    frames = frames.cpu()
-    pos, R, valid = (batch[k].clone() for k in ("uls_pos_w", "uls_R_w", "uls_valid"))
-    groups: dict[tuple, list[int]] = {}  # one installation (anchors, tags, side): one call
-    for i in torch.nonzero(frames.any(-1))[:, 0].tolist():
-        A, M = int(batch["num_anchors"][i]), int(batch["tag_valid"][i].sum())
-        key = (
-            A,
-            M,
-            bool(batch["planar"][i]),
-            float(batch["height"][i]),
-            float(batch["side"][i]),
-            batch["anchors_w"][i, :A].numpy().tobytes(),
-            batch["tags_b"][i, :M].numpy().tobytes(),
-        )
-        groups.setdefault(key, []).append(i)
-    for (A, M, planar, height, side, _, _), items in groups.items():
-        i0 = items[0]
-        b, k = torch.nonzero(frames[items], as_tuple=True)
-        b = torch.tensor(items)[b]
-        kw = dict(uls or {})
-        if kw.get("side") is None:
-            kw["side"] = None if side == 0 else side
-        res = solve_poses(
-            batch["ranges"][b, k, :M, :A].double(),
-            batch["mask"][b, k, :M, :A],
-            batch["anchors_w"][i0, :A].double(),
-            batch["tags_b"][i0, :M].double(),
-            planar=planar,
-            height=height if planar else None,
-            **kw,
-        )
-        pos[b, k] = res.poses[:, :3].to(pos.dtype)
-        R[b, k] = roma.unitquat_to_rotmat(res.poses[:, 3:]).to(R.dtype)
-        valid[b, k] = res.valid
-    device = out["uls_pos_w"].device
-    out.update(uls_pos_w=pos.to(device), uls_R_w=R.to(device), uls_valid=valid.to(device))
-    return out
 
 
 def step_durations(t: np.ndarray) -> np.ndarray:

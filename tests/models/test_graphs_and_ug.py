@@ -154,37 +154,3 @@ def test_values_behind_the_mask_are_never_read():
     out = _step(model, p0, R0, junk)
     for a, b in zip(ref, out, strict=True):
         assert torch.equal(a, b)
-
-
-def test_prior_gradient_rows_are_residual_times_the_range_jacobian():
-    """The `prior_gradient` inputs: r * d(range)/d(p) and r * d(range)/d(theta_body) / |t|."""
-    x = _inputs(B=2, M=3, A=4, seed=3, p_mask=1.0)
-    x = {k: v.double() if v.is_floating_point() else v for k, v in x.items()}
-    model = _model(False, prior_residual=True, prior_gradient=True).double()
-    p_n = torch.randn(2, 3, dtype=torch.float64)
-    R_n = roma.random_rotmat(2, dtype=torch.float64)
-    anchors_n = x["anchors_w"]  # N = W here (n_center 0, n_rot I)
-    geometry = model._prior_geometry(x, p_n, R_n, anchors_n)
-    resid, u, ru, rj = model._prior_features(x, *geometry, R_n)
-    assert resid.shape == (2, 3, 4, 1) and u.shape == ru.shape == rj.shape == (2, 3, 4, 3)
-
-    def ranges(p, R):
-        tags = (R[:, None] @ x["tags_b"][..., None])[..., 0] + p[:, None]
-        return (tags[:, :, None] - anchors_n[:, None]).norm(dim=-1)
-
-    eps = 1e-6
-    lever = x["tags_b"].norm(dim=-1)[..., None]
-    for i in range(3):
-        d = torch.zeros(3, dtype=torch.float64)
-        d[i] = eps
-        dp = (ranges(p_n + d, R_n) - ranges(p_n - d, R_n)) / (2 * eps)
-        dR = roma.rotvec_to_rotmat(d)  # a body-frame rotation: R @ exp(d)
-        dth = (ranges(p_n, R_n @ dR) - ranges(p_n, R_n @ dR.T)) / (2 * eps)
-        torch.testing.assert_close(ru[..., i], resid[..., 0] * dp, atol=1e-6, rtol=1e-6)
-        torch.testing.assert_close(rj[..., i], resid[..., 0] * dth / lever, atol=1e-6, rtol=1e-6)
-    # with the option the graph net's anchor input grows by those 6 columns, and a step runs
-    assert model.graph_net.encoders["anchor"][0].in_features == 4 + 4 + 6
-    for layout in ("dense", "sparse"):
-        model.graph_layout = layout
-        p, R, _, _ = _step(model, p_n, R_n, x)
-        assert torch.isfinite(p).all() and torch.isfinite(R).all()

@@ -275,10 +275,6 @@ def test_ranging_options_are_checked():
     ir = functools.partial(InertialNet, feat_dim=4, channels=8, hidden=16)
     with pytest.raises(ValueError, match="heading_gain must be in"):
         RangingOdometry(net, name="ir_ug", inertial=ir, heading_gain=0.0)
-    with pytest.raises(ValueError, match="tilt_gain must be in"):
-        RangingOdometry(net, name="ir_ug", inertial=ir, tilt_gain=-0.1)
-    with pytest.raises(ValueError, match="tilt_gain needs an IMU variant"):
-        RangingOdometry(net, name="ug", tilt_gain=0.02)
 
 
 def test_gyro_correction_off_is_the_strapdown_increment(flight):
@@ -301,21 +297,3 @@ def test_gyro_correction_off_is_the_strapdown_increment(flight):
     ir.gyro_correction = True
     again = ir(*args)
     assert not torch.allclose(again["delta_R"], out["delta_R"])
-
-
-def test_levelling_turns_the_tilt_back_and_leaves_the_yaw():
-    """``tilt_gain``: at rest (the specific force is gravity, seen in B) an estimate tilted by
-    6 deg is turned back onto the truth by a gain-1 step about a horizontal axis."""
-    model = _ir_model(True).double()
-    model.tilt_gain, model.max_heading_step = 1.0, 1.0
-    true = roma.rotvec_to_rotmat(torch.tensor([[0.0, 0.0, 0.7]], dtype=torch.float64))
-    f_b = true.transpose(-1, -2) @ torch.tensor([0.0, 0.0, 9.81], dtype=torch.float64)
-    imu = torch.cat([f_b, torch.zeros_like(f_b)], -1)[:, None].expand(1, 5, 6)
-    x = {"imu": imu, "imu_mask": torch.ones(1, 5, dtype=torch.bool)}
-    tilted = roma.rotvec_to_rotmat(torch.tensor([[0.1047, 0.0, 0.0]], dtype=torch.float64)) @ true
-    turn = model._level(x, tilted, torch.zeros(1, 3, dtype=torch.float64))
-    assert roma.rotmat_geodesic_distance(turn @ tilted, true).item() < 1e-3
-    assert roma.rotmat_to_rotvec(turn)[0, 2].abs().item() < 1e-9  # a horizontal axis
-    model.tilt_gain = 0.1
-    part = model._level(x, tilted, torch.zeros(1, 3, dtype=torch.float64)) @ tilted
-    assert roma.rotmat_geodesic_distance(part, true).item() == pytest.approx(0.9 * 0.1047, rel=0.02)

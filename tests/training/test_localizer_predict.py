@@ -265,16 +265,14 @@ def test_compare_groups_predict_runs_as_the_training_runs_they_passed(trained, t
     }
 
 
-@pytest.mark.parametrize(
-    "extra", [[], ["model.start_height_prior=true", "module.process_noise_lr_scale=30"]]
-)
+@pytest.mark.parametrize("extra", [[], ["model.start_height_prior=true"]])
 def test_a_learned_gain_run_trains_loads_and_streams_like_its_offline_pass(
     trained, tmp_path, extra
 ):
     """``model.correction_gain=learned``: the checkpoint rebuilds the gain's model (its process
     noise included), and the streaming Localizer carries its variance as the offline pass does;
-    with the start height prior too, fitted on the train flight and carried by the checkpoint,
-    and the process noise at its own rate."""
+    with the start height prior too, fitted on the train flight and carried by the checkpoint.
+    The process noise is its own parameter group, without weight decay."""
     root, _ = trained
     overrides = [*_train_overrides(root), "model.correction_gain=learned", *extra]
     with initialize_config_dir(config_dir=config_dir(), version_base="1.3"):
@@ -289,8 +287,7 @@ def test_a_learned_gain_run_trains_loads_and_streams_like_its_offline_pass(
         model.process_noise_raw, saved["state_dict"]["model.process_noise_raw"]
     )
     groups = saved["optimizer_states"][0]["param_groups"]
-    scale = 30.0 if extra else 1.0
-    assert [g["initial_lr"] for g in groups] == pytest.approx([1e-3, 1e-3 * scale])
+    assert [g["initial_lr"] for g in groups] == pytest.approx([1e-3, 1e-3])
     assert groups[1]["weight_decay"] == 0.0 and len(groups[1]["params"]) == 1
     assert model.start_height_prior == bool(extra)
     if extra:
