@@ -15,13 +15,19 @@ defaults:
   - method@baselines.uls_knn: uls_knn
   - method@baselines.ekf_cv: ekf_cv       # the UWB-only filter peer
   - experiment: indoor                   # after the baselines: it may switch one off (null)
-  # what an experiment sets for one variant alone (conf/experiment_model/<experiment>_<model>
-  # .yaml, where there is one): e.g. outdoor_ir_ulsg; the command line still wins
-  - optional experiment_model@_global_: ${experiment}_${model}
+  # after the experiment: what every variant shares (full: the experiment's own design;
+  # paper: the paper's, conf/recipe/paper.yaml); the command line still wins
+  - recipe: full
   - sweep: null                          # sweep=optuna_lr_width: an Optuna search (docs/sweeps.md)
   - debug: null                          # debug=smoke: a tiny run (applied last)
 
 seed: 0
+recipe: full             # set by the recipe group (conf/recipe/): full | paper
+# What the variants with an IMU (ir_ug, ir_ulsg) alone read (conf/model/ir_ug.yaml): a sweep
+# over all four variants may set them (ir.rotation_correction=ranging); model.* still wins.
+ir:
+  rotation_correction: graph   # graph (the paper's) | none | ranging (fusion.py)
+  correction_gain: full        # full (the paper's) | learned (fusion.py)
 threads: null            # torch intra-op threads (null: torch's default)
 ckpt_path: null          # resume: a checkpoint path, or "last"
 windows:                 # the datamodule (datamodules.WindowDataModule)

@@ -39,9 +39,15 @@ class ConfigError(ValueError):
 
 
 _POSITIVE = ("> 0", lambda v: v > 0)
+# Hydra's instantiation keys, allowed in any section that builds an object
+HYDRA_KEYS = ("_target_", "_partial_", "_recursive_", "_convert_", "_args_")
 _NONNEG = (">= 0", lambda v: v >= 0)
 _PROB = ("in [0, 1]", lambda v: 0 <= v <= 1)
 _EPOCHS = (">= -1 (-1: no limit)", lambda v: v >= -1)
+
+
+def _one_of(*choices: str) -> tuple:
+    return (" or ".join(repr(c) for c in choices), lambda v: v in choices)
 
 
 def _f(default: Any, check: tuple | None = None):
@@ -75,6 +81,34 @@ CHECKS: dict[str, dict[str, tuple]] = {
     },
     "augment.range_noise": {"sigma": _NONNEG},
     "augment.imu_bias": {"accel_sigma": _NONNEG, "gyro_sigma": _NONNEG},
+    "model": {
+        "gn_range_sigma": _POSITIVE,
+        "gn_huber": _POSITIVE,
+        "gn_prior_sigma": _POSITIVE,
+        "length_scale": _POSITIVE,
+        "residual_scale": _POSITIVE,
+        "max_speed": _POSITIVE,
+        "max_accel_bias": _POSITIVE,
+        "heading_gain": ("in (0, 1]", lambda v: 0 < v <= 1),
+        "heading_huber": _POSITIVE,
+        "max_heading_step": _POSITIVE,
+        "process_noise": _POSITIVE,
+        "start_pos_sigma": _POSITIVE,
+        "velocity_gain": ("in (0, 1)", lambda v: 0 < v < 1),
+        "bias_gain": ("in (0, 1)", lambda v: 0 < v < 1),
+        "graph_layout": _one_of("auto", "dense", "sparse", "padded"),
+        "rotation_correction": _one_of("graph", "none", "ranging"),
+        "correction_gain": _one_of("full", "learned"),
+        "frame": _one_of("nominal", "world"),
+    },
+    "model.graph_net": {
+        "hidden": _POSITIVE,
+        "layers": _POSITIVE,
+        "heads": _POSITIVE,
+        "dropout": _PROB,
+    },
+    "model.inertial": {"feat_dim": _POSITIVE, "channels": _POSITIVE, "hidden": _POSITIVE},
+    "loss": {"lambda_rel": _NONNEG, "rot_weight": _NONNEG},
 }
 
 
@@ -95,7 +129,11 @@ def schema_from_signature(fn, name: str, skip: tuple[str, ...] = (), checks=None
 def section_schemas() -> dict[str, tuple[type, bool]]:
     """name -> (schema, unknown keys are errors), built from the constructors the keys feed."""
     from datamodules import WindowDataModule
+    from nrio.models.fusion import RangingOdometry
+    from nrio.models.inertial import InertialNet
+    from nrio.models.uwb_gat import UWBGraphNet
     from nrio.training.augment import AUGMENTATIONS
+    from nrio.training.losses import CombinedLoss
     from nrio.training.module import NRIOModule
 
     windows = schema_from_signature(
@@ -124,12 +162,58 @@ def section_schemas() -> dict[str, tuple[type, bool]]:
             for key, cls in AUGMENTATIONS.items()
         ],
     )
+    graph_net = schema_from_signature(
+        UWBGraphNet.__init__,
+        "GraphNetSchema",
+        ("anchor_dim", "tag_dim", "body_dim", "out_dim"),
+        CHECKS["model.graph_net"],
+    )
+    inertial = schema_from_signature(
+        InertialNet.__init__, "InertialSchema", (), CHECKS["model.inertial"]
+    )
+    model = schema_from_signature(
+        RangingOdometry.__init__, "ModelSchema", ("graph_net", "inertial"), CHECKS["model"]
+    )
+    model = dataclasses.make_dataclass(
+        "ModelSchema",
+        [
+            ("graph_net", graph_net, field(default=None)),
+            ("inertial", inertial | None, field(default=None)),
+        ],
+        bases=(model,),
+    )
+    loss = schema_from_signature(CombinedLoss.__init__, "LossSchema", (), CHECKS["loss"])
     return {
         "windows": (windows, True),
         "module": (module, True),
         "augment": (augment, True),
+        "ir": (IRSchema, True),  # before model, whose IR keys read it
+        "model": (model, True),
+        "loss": (loss, True),
+        "data": (DataSchema, True),
         "trainer": (TrainerSchema, False),
     }
+
+
+@dataclass
+class DataSchema:
+    """The keys of ``data`` (conf/data/folder.yaml, `nrio.data.splits.load_splits`)."""
+
+    root: str | None = None
+    train: list[str] | None = None
+    val: list[str] | None = None
+    test: list[str] | None = None
+    cache: bool = True
+    resample_hz: float | None = _f(None, _POSITIVE)
+    resample_max_age_s: float = _f(0.25, _POSITIVE)
+
+
+@dataclass
+class IRSchema:
+    """The keys of ``ir``: what the variants with an IMU alone read (conf/model/ir_ug.yaml)."""
+
+    rotation_correction: str = _f("graph", CHECKS["model"]["rotation_correction"])
+    correction_gain: str = _f("full", CHECKS["model"]["correction_gain"])
 
 
 @dataclass
@@ -143,7 +227,6 @@ _RANGE_BIAS = (
     "null, 'mean', 'median' or 'installation'",
     lambda v: v in ("mean", "median", "installation"),
 )
-_IR_ROTATION = ("null, 'graph', 'none' or 'ranging'", lambda v: v in ("graph", "none", "ranging"))
 
 
 @dataclass
@@ -154,7 +237,7 @@ class TopSchema:
     threads: int | None = _f(None, _POSITIVE)
     ckpt_path: str | None = None
     range_bias: str | None = _f(None, _RANGE_BIAS)
-    ir_rotation_correction: str | None = _f(None, _IR_ROTATION)
+    recipe: str = _f("full", _one_of("full", "paper"))
 
 
 def validate_config(cfg: DictConfig | Mapping) -> None:
@@ -198,6 +281,8 @@ def _check(schema: type, value: Any, prefix: str, strict: bool) -> None:
     fields = {f.name: f for f in dataclasses.fields(schema)}
     for k, v in value.items():
         path = f"{prefix}.{k}" if prefix else str(k)
+        if k in HYDRA_KEYS:
+            continue
         if k not in fields:
             if strict:
                 raise ConfigError(path, f"unknown key; known keys: {sorted(fields)}")
@@ -234,6 +319,12 @@ def _check_value(tp: Any, v: Any, path: str) -> None:
     elif tp is str:
         if not isinstance(v, str):
             raise ConfigError(path, f"expected a string, got {_show(v)}")
+    elif typing.get_origin(tp) is list:
+        if not isinstance(v, (list, tuple)):
+            raise ConfigError(path, f"expected a list, got {_show(v)}")
+        (item,) = typing.get_args(tp) or (Any,)
+        for i, e in enumerate(v):
+            _check_value(item, e, f"{path}[{i}]")
 
 
 def _name(tp: Any) -> str:

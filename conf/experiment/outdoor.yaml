@@ -21,14 +21,26 @@ trainer:
   # at 10 (docs/results/README.md). 14 min on 2 cores shared by two runs.
   max_epochs: 30
 module:
+  compile: true              # the training step through torch.compile (docs/training.md)
   init_pos_sigma: 0.5
   init_yaw_sigma_deg: 10.0
   init_tilt_sigma_deg: 2.0
   init_uls_prob: 0.3
+# The design every variant shares (recipe=full; recipe=paper resets it). Why: the outdoor
+# entries of docs/results/log/ (decisions-2026-12-14a.md to decisions-2026-12-18a.md).
+# Ranges and anchors calibrated on train: each anchor's position with the pair biases
+# (docs/training.md, Range calibration).
+range_bias: installation
 model:
   length_scale: 5.0          # metres: the anchor rectangle is 10 m x 4 m
-  prior_residual: true
-  ls_rotation: true
+  prior_residual: true       # per-measurement residual + direction at the prior (fusion.py)
+  ls_rotation: true          # ULSG's body node also reads the ULS orientation
+  prior_gn_step: true        # the body node reads one Gauss-Newton update of the prior (fusion.py)
+  start_height_prior: true   # the start's height fused with the train flights' heights
+  start_pos_sigma: 2.0       # m, std of a ULS start (30 m out its height is off by > 1 m)
+ir:                          # the IR variants alone
+  rotation_correction: ranging   # the heading held by the lever-arm yaw step (fusion.py)
+  correction_gain: learned       # the graph's translation through a learned Kalman-like gain
 baselines:
   eskf:
     range_noise: learned     # range noise and bias fitted on data.train (not the simulator's)

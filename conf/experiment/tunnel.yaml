@@ -42,10 +42,16 @@ prior_uls:
   # one), and 1.0 m let poor ULS into the network (val xyz over 3 seeds: ULSG 0.79 -> 0.59 m,
   # IR-ULSG 2.92 -> 0.60 m; docs/results/README.md). The ULS baseline keeps conf/method/uls.yaml.
   max_residual: 0.3
+# The design every variant shares (recipe=full; recipe=paper resets it). Why: the tunnel
+# entries of docs/results/log/ (decisions-2026-12-14b.md, decisions-2026-12-18a.md,
+# decisions-2026-12-21.md).
 model:
   length_scale: 10.0         # metres: the anchors in range span ~40 m around the drone
-  prior_residual: true
-  ls_rotation: true
+  prior_residual: true       # per-measurement residual + direction at the prior (fusion.py)
+  ls_rotation: true          # ULSG's body node also reads the ULS orientation
+  prior_gn_step: true        # the body node reads one Gauss-Newton update of the prior (fusion.py)
+ir:                          # the IR variants alone
+  rotation_correction: ranging   # the heading held by the lever-arm yaw step (fusion.py)
 baselines:
   eskf:
     range_noise: learned     # range noise and bias fitted on data.train (not the simulator's)
@@ -53,3 +59,5 @@ baselines:
 callbacks:
   checkpoint:
     monitor: val/ape_xyz_rmse  # a 3-D scene: choose the checkpoint on the 3-D error
+  ema:
+    decay: 0.98   # validate and keep the weights' moving average: a time constant of 50 steps

@@ -65,7 +65,21 @@ def test_unknown_keys_are_rejected_by_hydra_struct_mode(override):
         ("ckpt_path=3", "ckpt_path", "string"),
         ("range_bias=max", "range_bias", "'median' or 'installation'"),
         ("range_bias=mean", None, None),
-        ("+ir_rotation_correction=yaw", "ir_rotation_correction", "'ranging'"),
+        ("ir.rotation_correction=yaw", "ir.rotation_correction", "'ranging'"),
+        ("ir.correction_gain=half", "ir.correction_gain", "'learned'"),
+        ("model.rotation_correction=yaw", "model.rotation_correction", "'ranging'"),
+        ("model.length_scale=-1", "model.length_scale", "> 0"),
+        ("model.use_ls=maybe", "model.use_ls", "true or false"),
+        ("+model.use_lss=true", "model.use_lss", "unknown key"),
+        ("model.graph_net.hidden=wide", "model.graph_net.hidden", "integer"),
+        ("+model.graph_net.head=2", "model.graph_net.head", "unknown key"),
+        ("model.graph_layout=fast", "model.graph_layout", "'padded'"),
+        ("loss.lambda_rel=-1", "loss.lambda_rel", ">= 0"),
+        ("+loss.lambda_abs=1", "loss.lambda_abs", "unknown key"),
+        ("data.resample_hz=0", "data.resample_hz", "> 0"),
+        ("data.train=fast", "data.train", "list"),
+        ("+data.trian=[a]", "data.trian", "unknown key"),
+        ("recipe=paper", None, None),
     ],
 )
 def test_bad_values_fail_with_the_key_named(override, key, word):
@@ -76,73 +90,6 @@ def test_bad_values_fail_with_the_key_named(override, key, word):
     with pytest.raises(ConfigError) as e:
         validate_config(cfg)
     assert e.value.key == key and str(e.value).startswith(key + ":") and word in str(e.value)
-
-
-@pytest.mark.parametrize(
-    "model, expected", [("ir_ulsg", "ranging"), ("ir_ug", "ranging"), ("ug", "graph")]
-)
-def test_one_key_sets_the_ir_variants_orientation(model, expected):
-    """``ir_rotation_correction=ranging`` reaches the IR variants only (a sweep over all four
-    variants can take it); an explicit ``model.rotation_correction`` wins; without it the
-    graph's rotation stays."""
-    ranging = ["experiment=indoor", f"model={model}", "+ir_rotation_correction=ranging"]
-    assert _compose(ranging).model.rotation_correction == expected
-    assert _compose(["experiment=indoor", f"model={model}"]).model.rotation_correction == "graph"
-    if model != "ug":
-        cfg = _compose([*ranging, "model.rotation_correction=none"])
-        assert cfg.model.rotation_correction == "none"
-
-
-@pytest.mark.parametrize(
-    "experiment, model, rotation, bias, gain, height_prior, gn_step",
-    [
-        # conf/experiment_model/outdoor_ir_ulsg.yaml
-        ("outdoor", "ir_ulsg", "ranging", "installation", "learned", True, True),
-        ("outdoor", "ir_ug", "graph", None, "full", False, False),
-        ("outdoor", "ulsg", "graph", None, None, False, False),
-        # conf/experiment_model/tunnel_ir_ulsg.yaml and tunnel_ir_ug.yaml
-        ("tunnel", "ir_ulsg", "ranging", None, "full", False, True),
-        ("tunnel", "ir_ug", "ranging", None, "full", False, False),
-        ("tunnel", "ulsg", "graph", None, None, False, False),
-        ("indoor", "ir_ulsg", "graph", None, "full", False, False),
-    ],
-)
-def test_experiment_model_defaults_reach_their_variant_alone(
-    experiment, model, rotation, bias, gain, height_prior, gn_step
-):
-    """conf/experiment_model/<experiment>_<model>.yaml sets what one experiment decided for one
-    variant; the other variants and experiments keep theirs, and the command line wins."""
-    cfg = _compose([f"experiment={experiment}", f"model={model}"])
-    assert cfg.model.get("rotation_correction") == rotation
-    assert cfg.range_bias == bias
-    assert cfg.model.get("correction_gain") == gain
-    assert cfg.model.start_height_prior == height_prior
-    assert cfg.model.get("start_pos_sigma", 1.0) == (2.0 if height_prior else 1.0)
-    assert cfg.model.prior_gn_step == gn_step
-    assert cfg.threads == (None if experiment == "indoor" else 1)  # small per-step ops
-    # the compiled training step: decided for outdoor IR-ULSG only (rule 28)
-    assert cfg.module.compile == (experiment == "outdoor" and model == "ir_ulsg")
-    # the weights' moving average: decided for tunnel IR-ULSG only (rule 38)
-    ema = 0.98 if (experiment, model) == ("tunnel", "ir_ulsg") else None
-    assert cfg.callbacks.ema.decay == ema
-    validate_config(cfg)
-    if model == "ir_ulsg" and experiment != "indoor":
-        cfg = _compose(
-            [
-                f"experiment={experiment}",
-                "model=ir_ulsg",
-                "range_bias=null",
-                "model.rotation_correction=graph",
-                "model.correction_gain=full",
-                "model.start_height_prior=false",
-            ]
-        )
-        assert cfg.range_bias is None and cfg.model.rotation_correction == "graph"
-        assert cfg.model.correction_gain == "full" and not cfg.model.start_height_prior
-        cfg = _compose(
-            [f"experiment={experiment}", "model=ir_ulsg", "+ir_rotation_correction=none"]
-        )
-        assert cfg.model.rotation_correction == "none"
 
 
 def test_config_error_is_a_value_error():
