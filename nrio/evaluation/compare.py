@@ -35,7 +35,7 @@ import numpy as np
 import pandas as pd
 import yaml
 
-from nrio.evaluation.conditions import CONDITIONS, read_errors_csv
+from nrio.evaluation.conditions import CONDITIONS, FLIGHT_GROUPS, read_errors_csv
 from nrio.evaluation.tum import read_tum
 
 RUN_MARKERS = ("metrics.json", "config.yaml", ".hydra/config.yaml")
@@ -227,10 +227,14 @@ class Row:
         return float(v.mean()), float(v.std(ddof=1)) if len(v) > 1 else 0.0, len(v)
 
 
-def metric_keys(split: str, metrics: list[str], conditions: list[str]) -> list[str]:
-    """Keys (without the method) of the table cells: ``<split>/<metric>``, ``<split>/cond/...``."""
+def metric_keys(
+    split: str, metrics: list[str], conditions: list[str], flights: list[str] = ()
+) -> list[str]:
+    """Keys (without the method) of the table cells: ``<split>/<metric>``, ``<split>/cond/...``
+    and ``<split>/flights/<group>/<metric>`` with ``<split>/flights/<group>/count``."""
     keys = [f"{split}/{m}" for m in metrics]
     keys += [f"{split}/cond/{c}/{m}" for c in conditions for m in metrics]
+    keys += [f"{split}/flights/{g}/{m}" for g in flights for m in [*metrics, "count"]]
     return keys
 
 
@@ -244,6 +248,17 @@ def present_conditions(runs: list[Run], split: str) -> list[str]:
     return [c for c in CONDITIONS if c in found]
 
 
+def present_flight_groups(runs: list[Run], split: str) -> list[str]:
+    """The flight groups (`FLIGHT_GROUPS`) with figures of the split in some run."""
+    found = {
+        k.split("/")[3]
+        for r in runs
+        for k in r.metrics or {}
+        if k.count("/") == 4 and k.split("/")[1:3] == [split, "flights"]
+    }
+    return [g for g in FLIGHT_GROUPS if g in found]
+
+
 def _baseline_rank(name: str) -> tuple[int, str]:
     return (BASELINE_ORDER.index(name) if name in BASELINE_ORDER else len(BASELINE_ORDER), name)
 
@@ -251,7 +266,7 @@ def _baseline_rank(name: str) -> tuple[int, str]:
 def aggregate(runs: list[Run], split: str, metrics: list[str]) -> tuple[list[Row], list[str]]:
     """Rows of the comparison (models, baselines, failed runs) and the conditions present."""
     conds = present_conditions(runs, split)
-    keys = metric_keys(split, metrics, conds)
+    keys = metric_keys(split, metrics, conds, present_flight_groups(runs, split))
     rows: list[Row] = []
     for scene in sorted({r.scene for r in runs}):
         in_scene = [r for r in runs if r.scene == scene]
@@ -318,12 +333,19 @@ def _fmt(mean: float, std: float, n: int, digits: int) -> str:
 
 
 def table_frame(
-    rows: list[Row], split: str, metrics: list[str], conds: list[str], digits: int = 3
+    rows: list[Row],
+    split: str,
+    metrics: list[str],
+    conds: list[str],
+    digits: int = 3,
+    flights: list[str] = (),
 ) -> tuple[pd.DataFrame, pd.DataFrame | None, pd.DataFrame]:
     """(Table III as text cells, Table IV as text cells or None, the numeric wide CSV frame).
 
     Table III: one row per method, per scene the ``mean ± std`` of each metric and n (runs or,
-    for a baseline, distinct results). Table IV: the same per condition.
+    for a baseline, distinct results). Table IV: the same per flight group (``flights``, the
+    paper's "Always In" / "Out to In"), then per condition. The wide frame also holds each
+    flight group's ``count`` (flights).
     """
     scenes = list(dict.fromkeys(r.scene for r in rows))
     labels = list(dict.fromkeys((r.method, r.kind) for r in rows))
@@ -357,9 +379,14 @@ def table_frame(
 
     t3 = build([(METRIC_TITLES.get(m, m), f"{split}/{m}") for m in metrics])
     t4 = None
-    if conds:
+    if conds or flights:
         t4 = build(
             [
+                (f"{g} {METRIC_TITLES.get(m, m)}", f"{split}/flights/{g}/{m}")
+                for g in flights
+                for m in metrics
+            ]
+            + [
                 (f"{c} {METRIC_TITLES.get(m, m)}", f"{split}/cond/{c}/{m}")
                 for c in conds
                 for m in metrics
@@ -370,7 +397,7 @@ def table_frame(
         rec = {"scene": r.scene, "method": r.method, "kind": r.kind, "status": r.status}
         rec["runs"] = len(r.runs)
         rec["seeds"] = " ".join(str(x.seed) for x in r.runs if x.seed is not None)
-        for key in metric_keys(split, metrics, conds):
+        for key in metric_keys(split, metrics, conds, flights):
             mean, std, n = r.stats(key)
             rec[f"{key}/mean"], rec[f"{key}/std"], rec[f"{key}/n"] = mean, std, n
         rec["reason"] = (
@@ -584,6 +611,7 @@ class Report:
     table4: pd.DataFrame | None
     wide: pd.DataFrame
     files: dict[str, Path]
+    flights: list[str] = field(default_factory=list)  # flight groups in Table IV
 
 
 def compare(
@@ -607,7 +635,8 @@ def compare(
     runs = [read_run(d, split) for d in dirs]
     common = drop_common_overrides(runs)
     rows, conds = aggregate(runs, split, list(metrics))
-    t3, t4, wide = table_frame(rows, split, list(metrics), conds, digits)
+    flights = present_flight_groups(runs, split)
+    t3, t4, wide = table_frame(rows, split, list(metrics), conds, digits, flights)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     files = {"csv": out / "compare.csv", "md": out / "compare.md"}
@@ -624,7 +653,7 @@ def compare(
     base = Path(os.path.commonpath([str(Path(p).resolve()) for p in paths]))
     md = _report_markdown(runs, t3, t4, split, list(metrics), files, base, common)
     files["md"].write_text(md)
-    return Report(runs, rows, conds, t3, t4, wide, files)
+    return Report(runs, rows, conds, t3, t4, wide, files, flights)
 
 
 def _report_markdown(runs, t3, t4, split, metrics, files, base: Path, common) -> str:
@@ -645,11 +674,14 @@ def _report_markdown(runs, t3, t4, split, metrics, files, base: Path, common) ->
     if t4 is not None:
         parts += [
             "",
-            "## Table IV: per condition",
+            "## Table IV: per flight group and per condition",
             "",
-            "`inside_hull` / `outside_hull`: body inside / outside the anchors' convex hull "
-            "(outdoor: `outside_hull` is the paper's *Out to In*); `normal` / `missing`: "
-            "outside / inside a missing-anchor window.",
+            "By flight (all labelled frames of the flights of the group): `always_inside`: "
+            "every frame inside the anchors' convex hull (the paper's *Always In*); "
+            "`outside_to_inside`: starts outside, flies in (*Out to In*); "
+            "`inside_to_outside`: starts inside, leaves; `always_outside`: never inside. "
+            "By frame: `inside_hull` / `outside_hull`: body inside / outside the hull; "
+            "`normal` / `missing`: outside / inside a missing-anchor window.",
             "",
             _markdown(t4),
         ]

@@ -3,8 +3,11 @@
 A simulated sequence directory holds ``labels.csv`` (`nrio.sim.labels`): per range step whether
 the body is inside the anchors' convex hull, inside a scripted anchor-loss window, and how many
 anchors are in range. The evaluation pools the errors of the frames of each condition
-(`CONDITIONS`) into ``<method>/<split>/cond/<condition>/<metric>`` and writes per-frame errors
-next to the TUM files (``<seq>.errors.csv``) for plots of error over time.
+(`CONDITIONS`) into ``<method>/<split>/cond/<condition>/<metric>``, groups the flights
+(sequences) by where their frames lie against the hull (`flight_group`, `FLIGHT_GROUPS`: the
+paper's "Always In" / "Out to In") and pools the frames of each group's flights into
+``<method>/<split>/flights/<group>/<metric>``, and writes per-frame errors next to the TUM files
+(``<seq>.errors.csv``) for plots of error over time.
 
 The generic reader does not keep a sequence's directory, so `labels_for` looks for it:
 ``data_root/<sequence>`` when the caller passes the dataset root, else the simulator's cache
@@ -33,6 +36,9 @@ CONDITIONS: dict[str, Callable[[pd.DataFrame], np.ndarray]] = {
     "normal": lambda lab: ~lab["missing_window"].to_numpy(bool),
     "missing": lambda lab: lab["missing_window"].to_numpy(bool),
 }
+# Flight groups of `flight_group`, in the order of the tables (the paper's "Always In" and
+# "Out to In" first).
+FLIGHT_GROUPS = ("always_inside", "outside_to_inside", "inside_to_outside", "always_outside")
 # Label columns copied into the per-frame error files.
 LABEL_COLUMNS = ("num_anchors", "inside_hull", "missing_window", "few_anchors")
 ERROR_COLUMNS = ("xy", "xyz", "z", "rot_deg")
@@ -104,6 +110,30 @@ def align_labels(labels: pd.DataFrame, t: np.ndarray) -> tuple[pd.DataFrame, np.
 def condition_masks(aligned: pd.DataFrame, found: np.ndarray) -> dict[str, np.ndarray]:
     """Frames of each condition of `CONDITIONS` (only frames with a label count)."""
     return {c: fn(aligned) & found for c, fn in CONDITIONS.items()}
+
+
+def flight_group(aligned: pd.DataFrame, found: np.ndarray) -> str | None:
+    """The group of `FLIGHT_GROUPS` of one flight (a sequence, or a slice of one), from the
+    ``inside_hull`` labels of its labelled frames (``found``; the frames scored, at the times of
+    the estimate, as in `align_labels`), in time order:
+
+    - ``always_inside``: every labelled frame inside the hull (the paper's "Always In");
+    - ``outside_to_inside``: the first labelled frame outside the hull and at least one frame
+      inside it (the paper's "Out to In": starts outside, flies in; it may leave again);
+    - ``inside_to_outside``: the first labelled frame inside and at least one frame outside
+      (starts inside, leaves the hull; it may come back);
+    - ``always_outside``: no labelled frame inside the hull.
+
+    Returns None for a flight without any labelled frame: it belongs to no group.
+    """
+    inside = aligned["inside_hull"].to_numpy(bool)[np.asarray(found, bool)]
+    if len(inside) == 0:
+        return None
+    if inside.all():
+        return "always_inside"
+    if not inside.any():
+        return "always_outside"
+    return "inside_to_outside" if inside[0] else "outside_to_inside"
 
 
 def errors_frame(

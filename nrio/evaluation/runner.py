@@ -3,7 +3,10 @@
 Metric keys are ``<method>/<split>/<metric>`` (pooled over all frames of the split),
 ``<method>/<split>/<sequence>/<metric>`` and, for sequences with condition labels (simulated
 data), ``<method>/<split>/cond/<condition>/<metric>`` (pooled over the frames of the condition,
-`nrio.evaluation.conditions.CONDITIONS`); see docs/data_format.md for the list.
+`nrio.evaluation.conditions.CONDITIONS`) and ``<method>/<split>/flights/<group>/<metric>``
+(pooled over the labelled frames of the flights of the group,
+`nrio.evaluation.conditions.flight_group`) with ``.../flights/<group>/count``, the number of
+its flights; see docs/data_format.md for the list.
 """
 
 from __future__ import annotations
@@ -21,9 +24,11 @@ from nrio.data.sequence import Sequence
 from nrio.data.trajectory import Trajectory
 from nrio.evaluation.conditions import (
     CONDITIONS,
+    FLIGHT_GROUPS,
     align_labels,
     condition_masks,
     errors_frame,
+    flight_group,
     labels_for,
     recovery_times,
     write_errors_csv,
@@ -44,6 +49,20 @@ log = logging.getLogger("nrio.evaluation")
 def safe_name(name: str) -> str:
     """A file-name-safe form of a sequence name such as ``fast[0.85:1]``."""
     return re.sub(r"[^A-Za-z0-9._-]+", "_", name).strip("_")
+
+
+def pooled_metrics(prefix: str, parts: list[tuple[dict[str, np.ndarray], np.ndarray]]) -> dict:
+    """`summarize` of the frames of ``parts`` ((errors, valid) per sequence) pooled, the keys
+    prefixed by ``prefix``; empty without any part (no keys rather than NaN figures)."""
+    if not parts:
+        return {}
+    pooled = concat_errors([e for e, _ in parts])
+    valid = np.concatenate([v for _, v in parts])
+    return {f"{prefix}{k}": v for k, v in summarize(pooled, valid).items()}
+
+
+def _frames(err: dict[str, np.ndarray], valid: np.ndarray, sel: np.ndarray) -> tuple:
+    return {k: e[sel] for k, e in err.items()}, valid[sel]
 
 
 def evaluate_method(
@@ -79,6 +98,7 @@ def evaluate_method(
             method.estimate(seqs[0].time_slice(0, min(len(seqs[0]), 200)))
         parts, valids, frames, seconds, outside = [], [], 0, 0.0, 0
         cond_parts: dict[str, list] = {c: [] for c in CONDITIONS}
+        flight_parts: dict[str, list] = {g: [] for g in FLIGHT_GROUPS}
         recovery: list[float] = []
         recovery_before: list[float] = []
         recovery_xy: list[float] = []
@@ -131,7 +151,10 @@ def evaluate_method(
                 masks = condition_masks(aligned, found)
                 for c, sel in masks.items():
                     if sel.any():
-                        cond_parts[c].append(({k: e[sel] for k, e in err.items()}, traj.valid[sel]))
+                        cond_parts[c].append(_frames(err, traj.valid, sel))
+                group = flight_group(aligned, found)
+                if group is not None:  # the flight's labelled frames, as in the cond keys
+                    flight_parts[group].append(_frames(err, traj.valid, found))
                 if masks["missing"].any() and masks["normal"].any():
                     normal_rmse = float(np.sqrt(np.mean(err["xyz"][masks["normal"]] ** 2)))
                     args = (traj.t, err["xyz"], masks["missing"], normal_rmse)
@@ -166,10 +189,11 @@ def evaluate_method(
                     100 * valid_fraction,
                 )
         for c, cp in cond_parts.items():
-            if cp:
-                pooled = concat_errors([e for e, _ in cp])
-                for k, v in summarize(pooled, np.concatenate([v for _, v in cp])).items():
-                    metrics[f"{name}/{split}/cond/{c}/{k}"] = v
+            metrics.update(pooled_metrics(f"{name}/{split}/cond/{c}/", cp))
+        for g, fp in flight_parts.items():  # a group without flights gives no keys
+            if fp:
+                metrics.update(pooled_metrics(f"{name}/{split}/flights/{g}/", fp))
+                metrics[f"{name}/{split}/flights/{g}/count"] = len(fp)
         if recovery:  # after the missing-anchor windows (see conditions.recovery_times)
             metrics[f"{name}/{split}/cond/missing/recovery_s_max"] = max(recovery)
             metrics[f"{name}/{split}/cond/missing/recovery_s_mean"] = float(np.mean(recovery))
