@@ -1,10 +1,13 @@
-"""ULS throughput on the indoor mid track: batched torch vs scipy one frame at a time.
+"""ULS throughput on the indoor mid track: `solve_poses` (the least-squares core over all
+frames) vs scipy one frame at a time.
 
     python bench/uls.py [--threads 1] [--scipy-frames 2000]
 
 Both solve the same planar problems (x, y, yaw at the known height) with the same residual;
-scipy is initialised at its previous solution, as a Ceres loop would be. Start-up (imports,
-data loading, one warm-up call) is excluded. Target: torch >= 100x scipy on one core.
+`solve_poses` starts every frame from its linear initialisation, scipy at its previous
+solution, as a Ceres loop would. Start-up (imports, data loading, one warm-up call that
+compiles or loads the compiled core) is excluded. Target: `solve_poses` >= 100x scipy on one
+core (the core runs on one thread; ``--threads`` sets torch's).
 """
 
 from __future__ import annotations
@@ -23,13 +26,14 @@ from _results import machine, update_section  # noqa: E402
 from nrio.config import resource  # noqa: E402
 from nrio.data.folder import read_sequence  # noqa: E402
 from nrio.geometry.poses import quat_to_yaw  # noqa: E402
+from nrio.lsq.core import resolve_backend  # noqa: E402
 from nrio.lsq.reference import solve_frame_scipy  # noqa: E402
 from nrio.lsq.uls import solve_poses  # noqa: E402
 
 
-def bench_torch(seq, residual: str, dtype, repeats: int) -> tuple[float, np.ndarray]:
+def bench_batched(seq, residual: str, repeats: int) -> tuple[float, np.ndarray]:
     args = [torch.from_numpy(x) for x in (seq.ranges, seq.mask, seq.anchors_w, seq.tags_b)]
-    kw = dict(planar=True, height=seq.meta.height, residual=residual, dtype=dtype)
+    kw = dict(planar=True, height=seq.meta.height, residual=residual)
     solve_poses(*(a[:100] if a.dim() == 3 else a for a in args), **kw)  # warm-up
     best = np.inf
     for _ in range(repeats):
@@ -73,28 +77,27 @@ def main() -> None:
     rows = []
     for residual in ("squared", "range"):
         sp_fps, sp_poses = bench_scipy(seq, residual, args.scipy_frames)
-        for dtype in (torch.float64, torch.float32):
-            fps, poses = bench_torch(seq, residual, dtype, args.repeats)
-            n = args.scipy_frames
-            diff = np.abs(poses[:n, :2] - sp_poses[:, :2]).max()
-            rmse = np.sqrt((np.linalg.norm(poses[:, :2] - gt[:, :2], axis=1) ** 2).mean())
-            rows.append((residual, str(dtype).split(".")[1], fps, sp_fps, fps / sp_fps, diff, rmse))
-            print(
-                f"{residual:8s} {rows[-1][1]:8s} torch {fps:10,.0f} frames/s  "
-                f"scipy {sp_fps:7,.0f} frames/s  ratio {fps / sp_fps:6.1f}x  "
-                f"max |torch-scipy| {diff:.2e} m  xy RMSE {rmse:.4f} m"
-            )
+        fps, poses = bench_batched(seq, residual, args.repeats)
+        n = args.scipy_frames
+        diff = np.abs(poses[:n, :2] - sp_poses[:, :2]).max()
+        rmse = np.sqrt((np.linalg.norm(poses[:, :2] - gt[:, :2], axis=1) ** 2).mean())
+        rows.append((residual, fps, sp_fps, fps / sp_fps, diff, rmse))
+        print(
+            f"{residual:8s} solve_poses {fps:10,.0f} frames/s  "
+            f"scipy {sp_fps:7,.0f} frames/s  ratio {fps / sp_fps:6.1f}x  "
+            f"max |solve_poses-scipy| {diff:.2e} m  xy RMSE {rmse:.4f} m"
+        )
     body = [
         f"`python bench/uls.py --threads {args.threads}` on the indoor mid track "
-        f"({len(seq)} frames, 3 tags x 8 anchors, planar). Machine: {machine()}.",
+        f"({len(seq)} frames, 3 tags x 8 anchors, planar); `solve_poses` backend: "
+        f"{resolve_backend()} (`nrio.lsq.core`). Machine: {machine()}.",
         "",
-        "| residual | dtype | torch batched [frames/s] | scipy per frame [frames/s] | ratio "
+        "| residual | solve_poses [frames/s] | scipy per frame [frames/s] | ratio "
         "| max abs diff [m] | xy RMSE [m] |",
-        "|---|---|---:|---:|---:|---:|---:|",
+        "|---|---:|---:|---:|---:|---:|",
     ]
     body += [
-        f"| {r} | {d} | {f:,.0f} | {s:,.0f} | {x:.1f}x | {e:.1e} | {m:.4f} |"
-        for r, d, f, s, x, e, m in rows
+        f"| {r} | {f:,.0f} | {s:,.0f} | {x:.1f}x | {e:.1e} | {m:.4f} |" for r, f, s, x, e, m in rows
     ]
     print(f"written to {update_section('ULS throughput', chr(10).join(body))}")
 

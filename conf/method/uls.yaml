@@ -1,4 +1,4 @@
-# ULS: per-frame least squares (the paper's Ceres baseline), batched in torch.
+# ULS: per-frame least squares (the paper's Ceres baseline), nrio/lsq/core.py.
 _target_: nrio.baselines.uls.ULS
 name: uls
 residual: squared    # squared (the paper's ||q-a||^2 - d^2) | range (||q-a|| - d)

@@ -55,7 +55,7 @@ from nrio.baselines.eskf import RANGE_NOISE, RangeNoise, fit_range_noise, range_
 from nrio.baselines.uls import ULS, held_steps
 from nrio.data.sequence import Sequence
 from nrio.data.trajectory import Trajectory
-from nrio.lsq import _frame_jit
+from nrio.lsq import core as lsq_core
 from nrio.lsq.bias import ESTIMATORS as PAIR_BIAS_ESTIMATORS
 from nrio.lsq.bias import PairBias
 
@@ -154,7 +154,7 @@ def _filter_steps(
     return T, STOP_END
 
 
-_filter_steps_jit = _frame_jit._jit(_filter_steps) if _frame_jit.AVAILABLE else None
+_filter_steps_jit = lsq_core.jit(_filter_steps) if lsq_core.AVAILABLE else None
 
 
 def resolve_backend(backend: str) -> str:
@@ -162,8 +162,8 @@ def resolve_backend(backend: str) -> str:
     if backend not in BACKENDS:
         raise ValueError(f"ekf_cv: backend {backend!r} not in {BACKENDS}")
     if backend == "auto":
-        return "numba" if _frame_jit.AVAILABLE else "numpy"
-    if backend == "numba" and not _frame_jit.AVAILABLE:
+        return "numba" if lsq_core.AVAILABLE else "numpy"
+    if backend == "numba" and not lsq_core.AVAILABLE:
         raise ImportError("ekf_cv: backend 'numba' needs numba (pip install numba)")
     return backend
 

@@ -49,7 +49,7 @@ from nrio.data.sequence import Sequence
 from nrio.data.trajectory import Trajectory
 from nrio.geometry.poses import tag_positions_w
 from nrio.lsq.bias import PairBias
-from nrio.lsq.frame import rotvec_to_matrix
+from nrio.lsq.core import rotvec_to_matrix
 
 log = logging.getLogger("nrio.eskf")
 

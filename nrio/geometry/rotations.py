@@ -33,7 +33,7 @@ def poses_to_pr(poses: Tensor) -> tuple[Tensor, Tensor]:
 
 def pr_to_poses(p: Tensor, R: Tensor) -> Tensor:
     """Poses [..., 7] (x y z qx qy qz qw) from positions and rotation matrices; the quaternion
-    sign is fixed to qw >= 0 (as `nrio.lsq.frame._matrix_to_quat`'s)."""
+    sign is fixed to qw >= 0 (as `nrio.lsq.core.matrix_to_quat`'s)."""
     q = roma.rotmat_to_unitquat(R)
     return torch.cat([p, torch.where(q[..., 3:] < 0, -q, q)], dim=-1)
 

@@ -6,13 +6,13 @@ import dataclasses
 
 import numpy as np
 import pytest
-import roma
 import torch
 from scipy.spatial.transform import Rotation
 
 from nrio.baselines.uls import ULS, ULSCalib
 from nrio.data.synthetic import make_sequence
 from nrio.geometry.poses import quat_to_yaw, tag_positions_w
+from nrio.lsq import core
 from nrio.lsq.frame import FrameSolver
 from nrio.lsq.reference import solve_frame_scipy
 from nrio.lsq.uls import (
@@ -250,13 +250,15 @@ def test_uls_calib_requires_fit_and_ground_truth():
         ULSCalib().fit([no_gt])
 
 
+@pytest.mark.skipif(not core.AVAILABLE, reason="numba is not installed")
 @pytest.mark.parametrize("planar", [False, True])
-def test_moment_path_equals_anchor_by_anchor(planar):
+def test_compiled_batch_equals_the_interpreted_one(planar, monkeypatch):
     seq = make_sequence(T=30, planar=planar, noise=0.05, seed=7)
     mask = seq.mask & (np.random.default_rng(0).random(seq.mask.shape) > 0.3)
     seq = dataclasses.replace(seq, mask=mask)
-    a = _solve(seq, residual="squared", moments=True)
-    b = _solve(seq, residual="squared", moments=False)
+    a = _solve(seq, residual="squared")
+    monkeypatch.setenv(core.BACKEND_ENV, "numpy")
+    b = _solve(seq, residual="squared")
     np.testing.assert_allclose(a.poses.numpy(), b.poses.numpy(), atol=1e-6)
     np.testing.assert_allclose(a.cost.numpy(), b.cost.numpy(), rtol=1e-6, atol=1e-9)
     assert torch.equal(a.status, b.status)
@@ -277,59 +279,79 @@ def test_ranges_no_pose_explains_are_flagged_inconsistent():
 
 
 @pytest.mark.parametrize("planar", [False, True])
-@pytest.mark.parametrize("moments", [True, False])
-def test_newton_terms_complete_the_hessian_of_the_squared_cost(planar, moments):
+@pytest.mark.parametrize("backend", ["numba", "numpy"])
+def test_newton_terms_complete_the_hessian_of_the_squared_cost(planar, backend):
     """J^T W J + the Newton terms equal half the finite-difference Hessian of the squared cost
     in the solver's own (right-perturbation) coordinates, away from the solution where the
-    residuals are large; the one-frame solver adds the same terms."""
-    from nrio.lsq import uls as U
-    from nrio.lsq.frame import FrameSolver
-
+    residuals are large; the compiled and interpreted kernels add the same terms."""
+    if backend == "numba" and not core.AVAILABLE:
+        pytest.skip("numba is not installed")
     seq = make_sequence(T=3, planar=planar, noise=0.3, seed=2)
-    d = torch.from_numpy(np.where(seq.mask, seq.ranges, 0.0))
-    w = torch.from_numpy(seq.mask).double()
-    anchors, tags = torch.from_numpy(seq.anchors_w), torch.from_numpy(seq.tags_b)
-    gt = torch.from_numpy(seq.gt)
-    if planar:
-        yaw = 2 * torch.atan2(gt[:, 5], gt[:, 6])
-        st = U._PosePlanar(torch.stack([gt[:, 0] + 0.3, gt[:, 1] - 0.2, yaw + 0.2], -1), 1.0)
-    else:
-        turn = roma.rotvec_to_rotmat(torch.tensor([0.2, -0.1, 0.3], dtype=torch.float64))
-        R = roma.unitquat_to_rotmat(gt[:, 3:]) @ turn
-        st = U._Pose6(gt[:, :3] + torch.tensor([0.3, -0.2, 0.4], dtype=torch.float64), R)
-    if moments:
-        problem = U._MomentProblem(anchors, d, w, tags, st.tags_soa(tags)[0])
-    else:
-        problem = U._DirectProblem(anchors, d, w, tags, "squared", None, 0.1)
-    H, _, C = problem.normal_equations(st)
-    P, h = st.dof, 1e-4
-    E = torch.eye(P, dtype=torch.float64) * h
-    ones = torch.ones(len(d), dtype=torch.bool)
+    kw = {"residual": "squared", "robust": None, "robust_scale": 0.1, "max_dop": 100.0}
+    solvers = [
+        FrameSolver(
+            seq.anchors_w, seq.tags_b, planar=planar, height=seq.meta.height, backend=b, **kw
+        )
+        for b in (backend, "numpy")
+    ]
+    gt = seq.gt
+    for k in range(len(gt)):
+        start = gt[k].copy()
+        start[:3] += [0.3, -0.2, 0.0 if planar else 0.4]
+        if planar:
+            yaw = 2 * np.arctan2(gt[k, 5], gt[k, 6]) + 0.2
+            start[3:] = [0.0, 0.0, np.sin(yaw / 2), np.cos(yaw / 2)]
+        else:
+            turn = Rotation.from_rotvec([0.2, -0.1, 0.3])
+            start[3:] = (Rotation.from_quat(gt[k, 3:]) * turn).as_quat()
+        Cs = []
+        for solver in solvers:
+            S, kern = solver.setup, solver._k
+            d = np.where(seq.mask[k], seq.ranges[k], 0.0)
+            wm = seq.mask[k].reshape(-1).astype(float)
+            x, R = solver.to_state(start)
+            P = solver.dof
+            H, g, C = np.empty((P, P)), np.empty(P), np.empty((P, P))
+            kern.evaluate(S, d, wm, True, 0, True, x, R, H, g, C)
+            h = 1e-4
+            E = np.eye(P) * h
 
-    def f(dx):
-        return problem.cost(st.step(dx.expand(len(d), P), ones))
+            def f(dx, S=S, kern=kern, d=d, wm=wm, x=x, R=R):
+                xc, Rc = np.empty(3), np.empty((3, 3))
+                kern.step(S, x, R, dx, xc, Rc)
+                return kern.frame_cost(S, d, wm, xc, Rc)
 
-    fd = torch.zeros(len(d), P, P, dtype=torch.float64)
-    for i in range(P):
-        for j in range(P):
-            fd[:, i, j] = (f(E[i] + E[j]) - f(E[i] - E[j]) - f(-E[i] + E[j]) + f(-E[i] - E[j])) / (
-                4 * h * h
-            )
-    newton = H + C
-    scale = fd.abs().amax((1, 2), keepdim=True)
-    assert ((0.5 * fd - newton).abs() / scale).max() < 1e-4
-    assert ((0.5 * fd - H).abs() / scale).max() > 1e-2  # the terms matter here
-    solver = FrameSolver(
-        seq.anchors_w,
-        seq.tags_b,
-        planar=planar,
-        height=seq.meta.height,
-        residual="squared",
-        robust=None,
-        robust_scale=0.1,
-        max_dop=100.0,
-    )
-    for k in range(len(d)):
-        sk = st.x[k].numpy() if planar else (st.p[k].numpy(), st.R[k].numpy())
-        _, _, Ck = solver._residuals(sk, d[k].numpy(), jac=True, newton_w=w[k].numpy().ravel())
-        np.testing.assert_allclose(Ck, C[k].numpy(), rtol=1e-8, atol=1e-8 * float(scale[k]))
+            fd = np.zeros((P, P))
+            for i in range(P):
+                for j in range(P):
+                    fd[i, j] = (
+                        f(E[i] + E[j]) - f(E[i] - E[j]) - f(-E[i] + E[j]) + f(-E[i] - E[j])
+                    ) / (4 * h * h)
+            scale = np.abs(fd).max()
+            assert (np.abs(0.5 * fd - (H + C)) / scale).max() < 1e-4
+            assert (np.abs(0.5 * fd - H) / scale).max() > 1e-2  # the terms matter here
+            Cs.append((C, scale))
+        np.testing.assert_allclose(Cs[0][0], Cs[1][0], rtol=1e-8, atol=1e-8 * Cs[0][1])
+
+
+@pytest.mark.parametrize("planar", [False, True])
+def test_linear_start_is_exact_on_exact_ranges(planar):
+    seq = make_sequence(T=20, planar=planar)
+    res = _solve(seq, max_iters=0)
+    np.testing.assert_allclose(res.poses[:, :3].numpy(), seq.gt[:, :3], atol=1e-6)
+    assert _rot_err_deg(res.poses[:, 3:].numpy(), seq.gt[:, 3:]).max() < 1e-4
+
+
+def test_linear_start_with_fewer_than_three_tags_located_puts_the_body_on_them():
+    """6-DoF, one tag located per frame (the others range too few anchors): no rotation, the
+    body at the tag less its lever arm (off by at most twice the lever arm), each frame from
+    its own ranges alone."""
+    seq = make_sequence(T=20, planar=False)
+    mask = seq.mask.copy()
+    mask[:, 1:, 3:] = False  # tags 1, 2: 3 anchors each, too few to be located
+    seq = dataclasses.replace(seq, mask=mask)
+    res = _solve(seq, max_iters=0)
+    lever = np.linalg.norm(seq.tags_b[0])
+    err = np.linalg.norm(res.poses[:, :3].numpy() - seq.gt[:, :3], axis=1)
+    assert err.max() <= 2 * lever + 1e-6
+    np.testing.assert_allclose(res.poses[:, 3:].numpy(), np.tile([0, 0, 0, 1.0], (20, 1)))

@@ -16,7 +16,8 @@ from nrio.graphs.builder import (
     build_graphs_auto,
     build_padded_graphs,
 )
-from nrio.localizer import _FrameULS, linear_init
+from nrio.localizer import _FrameULS
+from nrio.lsq.frame import FrameSolver
 from nrio.lsq.uls import solve_poses, solve_sequence
 from nrio.models.uwb_gat import UWBGraphNet
 
@@ -233,22 +234,22 @@ def test_frame_uls_resolves_mirror_images_as_solve_poses(side, height):
 
 @pytest.mark.parametrize("planar", [True, False])
 def test_linear_init_equals_the_batched_one(planar):
-    from nrio.lsq.uls import _initial_state
-
+    """The linear start alone (no iteration): the one-frame path gives the batched one's."""
     seq = make_sequence(T=30, planar=planar, noise=0.03, seed=5, with_imu=False)
     h = seq.meta.height
-    st = _initial_state(
-        torch.from_numpy(seq.ranges),
-        torch.from_numpy(seq.mask),
-        torch.from_numpy(seq.anchors_w),
-        torch.from_numpy(seq.tags_b),
-        planar,
-        h,
-        None,
-        -1.0,
+    kw = {"residual": "squared", "max_iters": 0}
+    ref = solve_sequence(seq, **kw).poses.numpy()
+    solver = FrameSolver(
+        seq.anchors_w,
+        seq.tags_b,
+        planar=planar,
+        height=h,
+        robust=None,
+        robust_scale=0.1,
+        max_dop=100.0,
+        **kw,
     )
-    ref = st.poses().numpy()
     for k in range(len(seq.t)):
-        pose = linear_init(seq.ranges[k], seq.mask[k], seq.anchors_w, seq.tags_b, planar, h)
+        pose = solver.solve_uls(seq.ranges[k], seq.mask[k])[0]
         np.testing.assert_allclose(pose[:3], ref[k, :3], atol=1e-6)
         assert abs(abs(pose[3:] @ ref[k, 3:]) - 1) < 1e-6

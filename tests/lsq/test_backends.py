@@ -1,4 +1,5 @@
-"""The compiled FrameSolver loop (`nrio.lsq._frame_jit`) takes the numpy loop's iterates."""
+"""The compiled least-squares core (numba) takes the iterates of the same kernels run by the
+interpreter (FrameSolver's "numpy" backend)."""
 
 from __future__ import annotations
 
@@ -11,11 +12,12 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from nrio.lsq import _frame_jit
-from nrio.lsq.frame import BACKEND_ENV, FrameSolver
+from nrio.lsq import core
+from nrio.lsq.core import BACKEND_ENV
+from nrio.lsq.frame import FrameSolver
 from nrio.lsq.uls import STATUS_DEGENERATE, STATUS_OK, STATUS_TOO_FEW
 
-needs_numba = pytest.mark.skipif(not _frame_jit.AVAILABLE, reason="numba is not installed")
+needs_numba = pytest.mark.skipif(not core.AVAILABLE, reason="numba is not installed")
 
 # 8 anchors x 3 tags, an indoor-like room; 9 anchors x 4 tags at about one height along a
 # tunnel (nearly coplanar: the mirror image of a pose across their plane fits as well)
@@ -86,19 +88,17 @@ def _same_pose(a, b, atol=1e-8):
 
 def _cost(solver, pose, ranges, mask):
     """The solver's objective, sum over the valid pairs of rho(r), at ``pose``."""
-    d = np.where(mask, ranges, 0.0)
-    r, _, _ = solver._residuals(solver.to_state(pose), d, jac=False)
-    return float(solver._robust(r)[1] @ mask.reshape(-1))
+    return solver.cost(pose, ranges, mask)
 
 
 def _assert_same(ref, frame, res_np, res_nb, atol=1e-8):
-    """The numpy and numba results of one frame agree: status, n, dop and pose to ``atol``.
+    """The interpreted and compiled results of one frame agree: status, n, dop and pose to
+    ``atol``.
 
     One exception, a tie at rounding level: where the optimum is flat to float64 (squared
     residuals of ~20 m ranges: d^2 ~ 400 m^2), the last Newton step changes the cost by about
     an ulp, and one path may accept it and the other not, leaving the poses that step apart
-    (~1e-8 m). The numpy path does the same to itself with the anchors reordered (a
-    reassociation of its sums). Such frames must then have equal costs to 1e-12."""
+    (~1e-8 m). Such frames must then have equal costs to 1e-12."""
     (p_np, s_np, n_np, dop_np), (p_nb, s_nb, n_nb, dop_nb) = res_np, res_nb
     assert (s_np, n_np) == (s_nb, n_nb)
     if np.isfinite(dop_np) or np.isfinite(dop_nb):
@@ -128,7 +128,7 @@ def test_numba_solve_matches_numpy(name, planar, residual, robust):
         res_np = ref.solve(*frame, init[k])
         ties += _assert_same(ref, frame, res_np, fast.solve(*frame, init[k]))
         statuses.append(res_np[1])
-        for pose in (res_np[0], gt[k]):  # the compiled range_ssr of `_FrameULS`'s mirror test
+        for pose in (res_np[0], gt[k]):  # the range residual of the mirror test
             assert fast.range_ssr(pose, *frame) == pytest.approx(
                 ref.range_ssr(pose, *frame), rel=1e-12, abs=1e-15
             )
@@ -218,8 +218,7 @@ def test_init_far_away(planar, robust):
 @pytest.mark.parametrize("planar", [True, False], ids=["planar", "6dof"])
 def test_dop_matches_including_singular(planar):
     gt, ranges, mask, init = _frames("tunnel", planar, K=5, seed=2)
-    ref, _ = _solvers("tunnel", planar)
-    R = np.eye(3)
+    ref, fast = _solvers("tunnel", planar)
     for k in range(len(gt)):
         for wm in (
             mask[k].reshape(-1).astype(float),
@@ -227,10 +226,7 @@ def test_dop_matches_including_singular(planar):
             np.eye(1, mask[k].size).ravel(),  # one range
         ):
             st = ref.to_state(init[k])
-            x, Rk = (st, R) if planar else st
-            dop = _frame_jit.frame_dop(
-                ref.anchors, ref.tags, wm, planar, 1.0 if planar else 0.0, x, Rk
-            )
+            dop = fast.dop(st, wm)
             expected = ref.dop(st, wm)
             if np.isfinite(expected):
                 assert dop == pytest.approx(expected, rel=1e-9)
@@ -239,7 +235,7 @@ def test_dop_matches_including_singular(planar):
 
 
 def test_numpy_backend_without_numba(monkeypatch):
-    monkeypatch.setattr(_frame_jit, "AVAILABLE", False)
+    monkeypatch.setattr(core, "AVAILABLE", False)
     monkeypatch.delenv(BACKEND_ENV, raising=False)
     gt, ranges, mask, init = _frames("room", False, K=1, seed=1)
     kw = {"planar": False, "height": None, "residual": "squared", "robust": None}
@@ -261,7 +257,7 @@ def test_backend_argument_and_environment(monkeypatch):
     monkeypatch.delenv(BACKEND_ENV, raising=False)
     with pytest.raises(ValueError, match="'jax'"):
         FrameSolver(ROOM, ROOM_TAGS, backend="jax", **kw)
-    auto = "numba" if _frame_jit.AVAILABLE else "numpy"
+    auto = "numba" if core.AVAILABLE else "numpy"
     assert FrameSolver(ROOM, ROOM_TAGS, **kw).backend == auto
     monkeypatch.setenv(BACKEND_ENV, "numpy")
     assert FrameSolver(ROOM, ROOM_TAGS, **kw).backend == "numpy"
@@ -271,7 +267,7 @@ def test_backend_argument_and_environment(monkeypatch):
     monkeypatch.setenv(BACKEND_ENV, "fortran")
     with pytest.raises(ValueError, match="'fortran'"):
         FrameSolver(ROOM, ROOM_TAGS, **kw)
-    if _frame_jit.AVAILABLE:
+    if core.AVAILABLE:
         monkeypatch.setenv(BACKEND_ENV, "numba")
         assert FrameSolver(ROOM, ROOM_TAGS, **kw).backend == "numba"
         # an explicit backend wins over the environment
@@ -296,9 +292,9 @@ def test_import_without_a_writable_cache():
         "import warnings\n"
         "with warnings.catch_warnings(record=True) as w:\n"
         "    warnings.simplefilter('always')\n"
-        "    from nrio.lsq import _frame_jit\n"
+        "    from nrio.lsq import core\n"
         "assert any('compiling without a cache' in str(x.message) for x in w), w\n"
-        "assert _frame_jit._pymax(1.0, 2.0) == 2.0\n"
+        "assert core._max(1.0, 2.0) == 2.0\n"
     )
     env = dict(os.environ, NUMBA_CACHE_LOCATOR_CLASSES="_IPythonCacheLocator")
     subprocess.run([sys.executable, "-c", code], check=True, env=env, timeout=300)
@@ -311,9 +307,9 @@ def test_without_numba_installed():
         import sys
         sys.modules["numba"] = None  # import numba -> ImportError
         import numpy as np
-        from nrio.lsq import _frame_jit
+        from nrio.lsq import core
         from nrio.lsq.frame import FrameSolver
-        assert not _frame_jit.AVAILABLE
+        assert not core.AVAILABLE
         kw = dict(planar=True, height=1.0, residual="range", robust=None, robust_scale=0.1,
                   max_dop=100.0)
         a = np.array([[0, 0, 0.5], [6, 0, 2.5], [6, 5, 0.3], [0, 5, 2.8]])
