@@ -100,7 +100,7 @@ def stream_inputs(seq):
 def time_localizer(
     model, seq, uls: dict, repeats: int, warmup: int = 100, max_steps=None, from_gt=False, **kw
 ) -> dict:
-    steps, dt0 = stream_inputs(seq)
+    steps, _ = stream_inputs(seq)
     if max_steps:
         steps = steps[: warmup + max_steps]
     all_times, all_uls = [], []
@@ -113,7 +113,6 @@ def time_localizer(
             height=seq.meta.height,
             body_side=seq.meta.body_side,
             uls=uls,
-            first_step_dt=dt0,
             **kw,
         )
         if from_gt:  # start running at once (ULS may never solve, e.g. one tag: no heading)
@@ -171,7 +170,7 @@ def bench_latency(repeats: int, quick: bool) -> list[dict]:
             r = time_localizer(model, seq, uls, repeats, max_steps=300 if quick else None)
             rows.append({"geometry": geo, "variant": variant, "path": "fast", **r})
             print(rows[-1], flush=True)
-            model.graph_net.fast = False  # the previous path: PyG modules + batched torch ULS
+            model.measurement.net.fast = False  # the previous path: PyG modules + batched torch ULS
             r = time_localizer(
                 model, seq, uls, 1, max_steps=100 if quick else 300, uls_solver="torch"
             )
@@ -251,7 +250,7 @@ def bench_throughput(batches: int | None, threads: int = 2) -> list[dict]:
         loader = dm.train_dataloader()
         n_total = len(loader)
         for path in ("fast", "before"):
-            module.model.graph_net.fast = path == "fast"
+            module.model.measurement.net.fast = path == "fast"
             limit = batches if path == "fast" else max(2, (batches or n_total) // 5)
             times, steps, t_data = [], 0, 0.0
             it = iter(loader)
@@ -282,7 +281,7 @@ def bench_throughput(batches: int | None, threads: int = 2) -> list[dict]:
             }
             rows.append(row)
             print(row, flush=True)
-        module.model.graph_net.fast = True
+        module.model.measurement.net.fast = True
     return rows
 
 

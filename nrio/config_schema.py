@@ -129,8 +129,10 @@ def schema_from_signature(fn, name: str, skip: tuple[str, ...] = (), checks=None
 def section_schemas() -> dict[str, tuple[type, bool]]:
     """name -> (schema, unknown keys are errors), built from the constructors the keys feed."""
     from datamodules import WindowDataModule
+    from nrio.models.filter import PoseFilter
     from nrio.models.fusion import RangingOdometry
     from nrio.models.inertial import InertialNet
+    from nrio.models.measurement import GraphMeasurement
     from nrio.models.uwb_gat import UWBGraphNet
     from nrio.training.augment import AUGMENTATIONS
     from nrio.training.losses import CombinedLoss
@@ -171,16 +173,22 @@ def section_schemas() -> dict[str, tuple[type, bool]]:
     inertial = schema_from_signature(
         InertialNet.__init__, "InertialSchema", (), CHECKS["model.inertial"]
     )
-    model = schema_from_signature(
-        RangingOdometry.__init__, "ModelSchema", ("graph_net", "inertial"), CHECKS["model"]
-    )
+    # RangingOdometry's own arguments and the options it routes to its two parts
+    parts = [
+        schema_from_signature(fn, name, skip, CHECKS["model"])
+        for fn, name, skip in (
+            (RangingOdometry.__init__, "VariantSchema", ("graph_net", "inertial")),
+            (PoseFilter.__init__, "FilterSchema", ("inertial",)),
+            (GraphMeasurement.__init__, "GraphSchema", ("graph_net", "feat_dim", "with_variance")),
+        )
+    ]
     model = dataclasses.make_dataclass(
         "ModelSchema",
         [
             ("graph_net", graph_net, field(default=None)),
             ("inertial", inertial | None, field(default=None)),
         ],
-        bases=(model,),
+        bases=tuple(parts),
     )
     loss = schema_from_signature(CombinedLoss.__init__, "LossSchema", (), CHECKS["loss"])
     return {

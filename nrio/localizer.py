@@ -8,9 +8,10 @@ for t, ranges, imu_t, imu in stream:          # ranges [M, A] (NaN or mask for m
 ```
 Per step it does what the offline pipeline does for a whole sequence (`prepare_sequence` +
 `run_online`): the nominal frame from the anchors in range, the ULS prior of that frame, the IMU
-samples since the previous step, then one `RangingOdometry.step`. The same inputs give the same
-poses as `run_online` (tested). Until ULS first solves a frame there is no estimate to start
-from: `step` returns the ULS pose and `valid` is False.
+samples since the previous step, then `nrio.training.online.online_step`, the step the offline
+pass runs too. The same inputs give the same poses as `run_online` (tested). A run starts at
+the first step after the first one whose ULS pose is valid; until then `step` returns the ULS
+pose and `valid` is False.
 
 Asynchronous ranges (a radio that ranges one anchor at a time): with ``resample_hz`` (taken
 from the checkpoint of a model trained with ``data.resample_hz``) feed each range, or any
@@ -30,9 +31,9 @@ tags and anchors, in the order of ``tags_b`` / ``anchors_w``, to look its biases
 ``range_bias=installation`` the surveyed ``anchors_w`` are moved by the offsets the training
 fitted.
 
-The one-frame ULS runs in numpy (`nrio.lsq.frame.FrameSolver` from the linear initialisation
-of `solve_poses`, ported in `linear_init`): `solve_poses` is built for many frames, and on one
-frame its per-call torch overhead was most of a step (``uls_solver="torch"`` keeps it).
+The one-frame ULS is `nrio.lsq.frame.FrameSolver.solve_uls`: the least-squares core of
+`solve_poses` (`nrio.lsq.core`) on the one frame, without tensors in or out
+(``uls_solver="torch"`` calls `solve_poses` on it instead).
 """
 
 from __future__ import annotations
@@ -48,17 +49,13 @@ from hydra.utils import instantiate
 from nrio.data.sequence import Meta
 from nrio.data.steps import RangeHold
 from nrio.data.steps import check_options as check_step_options
-from nrio.geometry.nominal import NominalFrameTracker, anchor_plane
+from nrio.geometry.nominal import NominalFrameTracker
 from nrio.lsq.bias import PairBias
-from nrio.lsq.frame import FrameSolver, _matrix_to_quat, _quat_to_matrix
-from nrio.lsq.uls import (
-    MIRROR_THRESHOLD,
-    MIRROR_TOL,
-    STATUS_OK,
-    resolve_mirror,
-    solve_poses,
-)
+from nrio.lsq.core import matrix_to_quat, quat_to_matrix
+from nrio.lsq.frame import FrameSolver
+from nrio.lsq.uls import STATUS_OK, solve_poses
 from nrio.models.fusion import RangingOdometry
+from nrio.training.online import online_step
 from nrio.training.prepare import imu_sample_weights
 
 CHECKPOINT_KEY = "nrio"  # what NRIOModule adds to its checkpoints: the model's config
@@ -100,10 +97,9 @@ class Localizer:
             unless ``uls`` gives one.
         uls: keyword arguments of the ULS prior (`solve_poses`; the training run's
             ``prior_uls``).
-        first_step_dt: seconds assumed for the first step (default: 1 / the IMU span of it).
         max_imu_gap: integration weight cap of one IMU sample (as `imu_per_step`).
-        uls_solver: ``"frame"`` (numpy, default) or ``"torch"`` (`solve_poses` on one frame;
-            same results to the solver tolerance, several times slower).
+        uls_solver: ``"frame"`` (`FrameSolver.solve_uls`, default) or ``"torch"``
+            (`solve_poses` on one frame: the same solve, with tensors in and out).
         range_bias: [M, A] bias (m) removed from every range before the model reads it, for a
             model trained with ``range_bias`` (`from_checkpoint` builds it from the
             checkpoint's table and the tag and anchor ids).
@@ -120,7 +116,6 @@ class Localizer:
         height: float | None = None,
         uls: dict | None = None,
         body_side: str | None = None,
-        first_step_dt: float | None = None,
         max_imu_gap: float = 0.1,
         uls_solver: str = "frame",
         range_bias: np.ndarray | None = None,
@@ -140,7 +135,7 @@ class Localizer:
         self.uls = dict(uls or {})
         if self.uls.get("side") is None:
             self.uls["side"] = Meta(body_side=body_side).side
-        self.first_step_dt, self.max_imu_gap = first_step_dt, max_imu_gap
+        self.max_imu_gap = max_imu_gap
         self.dtype = next(model.parameters()).dtype
         f = self.dtype
         self._static = {
@@ -300,7 +295,7 @@ class Localizer:
         elif self.uls_solver == "frame":
             pose, ok = self._frame.solve(ranges, mask)
             uls_pose = torch.from_numpy(pose)[None]
-            uls_R = torch.from_numpy(_quat_to_matrix(pose[3:])).to(f)[None]
+            uls_R = torch.from_numpy(quat_to_matrix(pose[3:])).to(f)[None]
             uls_valid = torch.tensor([ok])
         else:
             uls = solve_poses(
@@ -324,35 +319,21 @@ class Localizer:
             uls_R_w=uls_R,
             uls_valid=uls_valid,
         )
-        dt = self._step_dt(t, imu_t)
+        first = self._t_prev is None  # a step without a previous one: no interval to run
+        dt = 0.0 if first else float(t) - self._t_prev
         if self.model.uses_imu:
             x.update(self._imu_inputs(imu_t, imu, dt))
         self._t_prev = float(t)
-        if self.state is None:
-            if not bool(uls_valid[0]):  # nothing to start from yet
-                return uls_pose[0].double().numpy()
-            f_b = None
-            if self.model.uses_imu:
-                f_b = self.model.mean_specific_force(x["imu"], x["imu_mask"])
-            self.state = self.model.initial_state(
-                x["uls_pos_w"], x["uls_R_w"], f_b=f_b, n_rot=x["n_rot"]
-            )
-            self.valid = True
-        self.state, _ = self.model.step(self.state, x)
-        R = self.state["R"][0].double().numpy()
-        pose = np.concatenate([self.state["p"][0].double().numpy(), _matrix_to_quat(R)])
+        can_start = uls_valid & (not first)
+        if not (self.valid or bool(can_start[0])):  # nothing to start from yet
+            return uls_pose[0].double().numpy()
+        started = torch.tensor([self.valid])
+        self.state, now, (p, R) = online_step(self.model, self.state, started, x, can_start)
+        self.valid = bool(now[0])
+        pose = np.concatenate([p[0].double().numpy(), matrix_to_quat(R[0].double().numpy())])
         if not np.isfinite(pose).all():
             raise FloatingPointError(f"{self.model.name}: non-finite pose at t={t}")
         return pose
-
-    def _step_dt(self, t: float, imu_t: np.ndarray | None) -> float:
-        if self._t_prev is not None:
-            return float(t) - self._t_prev
-        if self.first_step_dt is not None:
-            return float(self.first_step_dt)
-        if imu_t is not None and len(imu_t) > 1:
-            return float(imu_t[-1] - imu_t[0]) * len(imu_t) / (len(imu_t) - 1)
-        return 0.1
 
     def _imu_inputs(self, imu_t, imu, dt: float) -> dict[str, torch.Tensor]:
         f = self.dtype
@@ -374,17 +355,12 @@ class Localizer:
 
 # ------------------------------------------------------------------------ one-frame ULS
 class _FrameULS:
-    """`solve_poses` on one frame in numpy: its linear initialisation, then `FrameSolver`, and
-    for coplanar anchors the same mirror-image test (`resolve_mirror`)."""
+    """`solve_poses` on one frame: `FrameSolver.solve_uls` with the options of ``uls`` (the
+    keyword arguments of `solve_poses`), its linear start and mirror test included."""
 
     def __init__(self, anchors_w, tags_b, planar: bool, height, uls: dict):
         kw = dict(uls)
-        side = kw.pop("side", None)
-        self.side = None if side is None else float(side)
-        self.mirror_threshold = float(kw.pop("mirror_threshold", MIRROR_THRESHOLD))
-        self.mirror_tol = float(kw.pop("mirror_tol", MIRROR_TOL))
-        for k in ("dtype", "moments"):  # numerics of the batched solver only
-            kw.pop(k, None)
+        kw.pop("dtype", None)  # of the batched solver's outputs only
         if kw.pop("init", None) is not None:
             raise ValueError("the Localizer's ULS starts from its linear initialisation")
         kw.setdefault("residual", "squared")
@@ -392,163 +368,8 @@ class _FrameULS:
         kw.setdefault("robust_scale", 0.1)
         kw.setdefault("max_dop", 100.0)
         self.solver = FrameSolver(anchors_w, tags_b, planar=planar, height=height, **kw)
-        self.anchors, self.tags = anchors_w, tags_b
-        self.planar, self.height = planar, height
-        self.plane = anchor_plane(anchors_w)  # centre, axes, spreads, coplanar
-        self.mirrored = self.plane[3] and not planar
-        self.system = _LinearTags.of(anchors_w, tags_b, planar, height, self.plane)
+        self.mirrored = self.solver.mirrored
 
     def solve(self, ranges: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, bool]:
-        first = -1.0 if self.side is None else self.side
-        pose, status = self._solve_from(ranges, mask, first)
-        if not self.mirrored:
-            return pose, status == STATUS_OK
-        center, normal = self.plane[0], self.plane[1][:, 2]
-        q = self.solver.tags_w(pose)
-        reflected = q - 2 * ((q - center) @ normal)[:, None] * normal
-        if len(self.tags) >= 3 and self.solver.rotation:
-            R, p = rigid_fit(self.tags, reflected)
-            start = np.concatenate([p, _matrix_to_quat(R)])
-        else:
-            p = pose[:3] - 2 * ((pose[:3] - center) @ normal) * normal
-            start = np.concatenate([p, pose[3:]])
-        pose_m, status_m, _, _ = self.solver.solve(ranges, mask, start)
-        q_m = self.solver.tags_w(pose_m)
-        take, ambiguous = resolve_mirror(
-            self.solver.range_ssr(pose, ranges, mask),
-            self.solver.range_ssr(pose_m, ranges, mask),
-            int(mask.sum()) - self.solver.dof,
-            float(np.linalg.norm(q - q_m, axis=-1).max()),
-            float((pose[:3] - center) @ normal),
-            float((pose_m[:3] - center) @ normal),
-            self.side,
-            self.mirror_threshold,
-            self.mirror_tol,
-        )
-        if take:
-            pose, status = pose_m, status_m
-        return pose, status == STATUS_OK and not ambiguous
-
-    def _solve_from(self, ranges, mask, side: float):
-        init = linear_init(
-            ranges,
-            mask,
-            self.anchors,
-            self.tags,
-            self.planar,
-            self.height,
-            side,
-            self.plane,
-            self.system,
-            self.solver.rotation,
-        )
-        pose, status, _, _ = self.solver.solve(ranges, mask, init)
-        return pose, status
-
-
-class _LinearTags:
-    """`nrio.lsq.uls._linear_tag_positions` for one frame, with what depends on the anchors
-    (and, planar, the tags' heights) computed once: ``__call__(ranges, mask)`` -> q [M,3],
-    usable [M], the last unknown [M]."""
-
-    def __init__(self, anchors: np.ndarray, tags_z: np.ndarray | None = None):
-        if tags_z is not None:
-            a_xy = anchors[:, :2]
-            self.rows = np.concatenate([-2 * a_xy, np.ones((len(anchors), 1))], axis=1)
-            dz2 = (tags_z[:, None] - anchors[None, :, 2]) ** 2
-            self.b0 = -dz2 - (a_xy**2).sum(-1)  # [M,A]
-            self.need = 3
-        else:
-            self.rows = np.concatenate([-2 * anchors, np.ones((len(anchors), 1))], axis=1)
-            self.b0 = -(anchors**2).sum(-1)  # [A]
-            self.need = 4
-        self.tags_z = tags_z
-        n = self.n = self.rows.shape[1]
-        self.outer = (self.rows[:, :, None] * self.rows[:, None, :]).reshape(len(self.rows), -1)
-        self.eye = 1e-9 * np.eye(n)
-
-    @classmethod
-    def of(cls, anchors, tags_b, planar: bool, height, plane) -> _LinearTags:
-        """The system `linear_init` solves: planar, the tags at their known heights; 6-DoF, in
-        the anchors' principal frame (``plane``: `anchor_plane`), with the out-of-plane
-        coordinate solved from the squared norm where the anchors are coplanar."""
-        if planar:
-            return cls(anchors, tags_b[:, 2] + height)
-        center, R_f, _, flat = plane
-        return cls((anchors - center) @ R_f, np.zeros(len(tags_b)) if flat else None)
-
-    def __call__(self, ranges, mask):
-        w = mask.astype(np.float64)
-        AtA = (w @ self.outer).reshape(-1, self.n, self.n)
-        Atb = (w * (ranges**2 + self.b0)) @ self.rows
-        scale = np.maximum(np.einsum("mii->m", AtA) / self.n, 1.0)[:, None, None]
-        sol = np.linalg.solve(AtA + scale * self.eye, Atb[..., None])[..., 0]
-        usable = mask.sum(-1) >= self.need
-        if self.tags_z is not None:
-            q = np.concatenate([sol[:, :2], self.tags_z[:, None]], axis=1)
-        else:
-            q = sol[:, :3]
-        return np.where(usable[:, None], q, 0.0), usable, sol[:, -1]
-
-
-def rigid_fit(tags_b: np.ndarray, q: np.ndarray, w: np.ndarray | None = None):
-    """Weighted Kabsch: the rotation [3,3] and position [3] with q ~ R tags_b + p."""
-    w = np.ones(len(q)) if w is None else w
-    wn = w / w.sum()
-    mt, mq = wn @ tags_b, wn @ q
-    U, _, Vt = np.linalg.svd(((q - mq) * wn[:, None]).T @ (tags_b - mt))
-    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt)) or 1.0])
-    R = U @ D @ Vt
-    return R, mq - R @ mt
-
-
-def linear_init(
-    ranges,
-    mask,
-    anchors,
-    tags_b,
-    planar,
-    height,
-    side=-1.0,
-    plane=None,
-    system=None,
-    rotation=True,
-):
-    """The initial pose [7] of `solve_poses` (`nrio.lsq.uls._initial_state`) for one frame
-    (``plane``: `anchor_plane` of the anchors, computed when not given; ``system``: the
-    `_LinearTags` of these anchors and tags, built when not given; ``rotation`` False: the
-    tags cannot fix it, identity)."""
-    centroid = anchors.mean(0)
-    if plane is None and not planar:
-        plane = anchor_plane(anchors)
-    if system is None:
-        system = _LinearTags.of(anchors, tags_b, planar, height, plane)
-    if planar:
-        q, usable, _ = system(ranges, mask)
-        w = usable.astype(np.float64)
-        n = float(w.sum())
-        if n == 0:
-            return np.array([*centroid[:2], height, 0.0, 0.0, 0.0, 1.0])
-        # 2-D weighted Kabsch on complex numbers: q ~ e^(i yaw) t + xy
-        zq, zt = q[:, 0] + 1j * q[:, 1], tags_b[:, 0] + 1j * tags_b[:, 1]
-        mq, mt = (w @ zq) / n, (w @ zt) / n
-        yaw = float(np.angle(w @ (np.conj(zt - mt) * (zq - mq)))) if n >= 2 and rotation else 0.0
-        xy = mq - np.exp(1j * yaw) * mt
-        xy = (xy.real, xy.imag)
-        return np.array([xy[0], xy[1], height, 0.0, 0.0, np.sin(yaw / 2), np.cos(yaw / 2)])
-    center, R_f, _, flat = plane
-    q_f, usable, s2 = system(ranges, mask)  # in the anchors' principal frame
-    if flat:
-        h = side * np.sqrt(np.maximum(s2 - (q_f[:, :2] ** 2).sum(-1), 0.0))
-        q_f = np.concatenate([q_f[:, :2], h[:, None]], axis=1)
-    q = q_f @ R_f.T + center
-    w = usable.astype(np.float64)
-    n = w.sum()
-    R = np.eye(3)
-    if n >= 3 and rotation:
-        R, p = rigid_fit(tags_b, q, w)
-    elif n > 0:  # rotation unknown: identity, the body on the tags
-        p = (w @ q) / n - R @ (w @ tags_b) / n
-    else:
-        p = centroid
-    return np.concatenate([p, _matrix_to_quat(R)])
+        pose, status, _, _ = self.solver.solve_uls(ranges, mask)
+        return pose, status == STATUS_OK

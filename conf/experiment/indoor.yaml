@@ -18,5 +18,5 @@ module:
   init_yaw_sigma_deg: 30.0
 model:
   length_scale: 3.0          # metres: the anchors span ~7 m x 6 m
-  prior_residual: true       # per-measurement residual + direction at the prior (see fusion.py)
+  prior_residual: true       # per-measurement residual + direction at the prior (measurement.py)
   ls_rotation: true          # ULSG also sees the ULS heading (UG has no ULS input)

@@ -33,13 +33,13 @@ module:
 range_bias: installation
 model:
   length_scale: 5.0          # metres: the anchor rectangle is 10 m x 4 m
-  prior_residual: true       # per-measurement residual + direction at the prior (fusion.py)
+  prior_residual: true       # per-measurement residual + direction at the prior (measurement.py)
   ls_rotation: true          # ULSG's body node also reads the ULS orientation
-  prior_gn_step: true        # the body node reads one Gauss-Newton update of the prior (fusion.py)
+  prior_gn_step: true        # the body node reads one Gauss-Newton update of the prior (measurement.py)
   start_height_prior: true   # the start's height fused with the train flights' heights
   start_pos_sigma: 2.0       # m, std of a ULS start (30 m out its height is off by > 1 m)
 ir:                          # the IR variants alone
-  rotation_correction: ranging   # the heading held by the lever-arm yaw step (fusion.py)
+  rotation_correction: ranging   # the heading held by the lever-arm yaw step (filter.py)
   correction_gain: learned       # the graph's translation through a learned Kalman-like gain
 baselines:
   eskf:

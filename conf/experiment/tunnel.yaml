@@ -47,11 +47,11 @@ prior_uls:
 # decisions-2026-12-21.md).
 model:
   length_scale: 10.0         # metres: the anchors in range span ~40 m around the drone
-  prior_residual: true       # per-measurement residual + direction at the prior (fusion.py)
+  prior_residual: true       # per-measurement residual + direction at the prior (measurement.py)
   ls_rotation: true          # ULSG's body node also reads the ULS orientation
-  prior_gn_step: true        # the body node reads one Gauss-Newton update of the prior (fusion.py)
+  prior_gn_step: true        # the body node reads one Gauss-Newton update of the prior (measurement.py)
 ir:                          # the IR variants alone
-  rotation_correction: ranging   # the heading held by the lever-arm yaw step (fusion.py)
+  rotation_correction: ranging   # the heading held by the lever-arm yaw step (filter.py)
 baselines:
   eskf:
     range_noise: learned     # range noise and bias fitted on data.train (not the simulator's)

@@ -117,11 +117,11 @@ class NRIOModule(L.LightningModule):
         p0, R0, from_uls = self.initial_pose(batch, train)
         # the start's std: ULS's (as online) or the noise drawn here (learned gain, height prior)
         noisy = torch.full_like(p0[:, 0], max(self.init_pos_sigma, 1e-3))
-        pos_sigma = torch.where(from_uls, self.model.start_pos_sigma, noisy)
+        pos_sigma = torch.where(from_uls, self.model.filter.start_pos_sigma, noisy)
         n_rot = batch["n_rot"][:, 0]
         if not self.model.uses_imu:
             return self.model.initial_state(p0, R0, pos_sigma=pos_sigma, n_rot=n_rot)
-        f_b = self.model.mean_specific_force(batch["imu"][:, 0], batch["imu_mask"][:, 0])
+        f_b = self.model.filter.mean_specific_force(batch["imu"][:, 0], batch["imu_mask"][:, 0])
         R0 = torch.where(from_uls[:, None, None], level_with_gravity(R0, f_b), R0)
         v0 = batch["gt_v_w"][:, 0]
         if train:
@@ -181,14 +181,8 @@ class NRIOModule(L.LightningModule):
             out = self.model.rollout(batch, state)
         # The rotation is trained where the tags fix it or an IMU integrates it.
         rot_valid = None if self.model.uses_imu else batch.get("rot_observed")
-        losses = self.loss(
-            out,
-            batch["gt_p_w"],
-            batch["gt_R_w"],
-            batch["n_center"],
-            batch["n_rot"],
-            rot_valid=rot_valid,
-        )
+        frame = self.model.frames(batch["n_center"], batch["n_rot"])  # L_abs's frame
+        losses = self.loss(out, batch["gt_p_w"], batch["gt_R_w"], *frame, rot_valid=rot_valid)
         return out, losses
 
     # ------------------------------------------------------------------------ steps
@@ -262,7 +256,7 @@ class NRIOModule(L.LightningModule):
         constant, not weights to shrink)."""
         if not self.model.learned_gain:
             return [{"params": list(self.parameters())}]
-        noise = self.model.process_noise_raw
+        noise = self.model.filter.process_noise_raw
         rest = [p for p in self.parameters() if p is not noise]
         return [{"params": rest}, {"params": [noise], "weight_decay": 0.0}]
 

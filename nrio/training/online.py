@@ -16,7 +16,7 @@ from nrio.data.trajectory import Trajectory
 from nrio.geometry.rotations import pr_to_poses, yaw_rotmat
 from nrio.lsq.bias import PairBias
 from nrio.models.fusion import STATIC_INPUTS, RangingOdometry
-from nrio.training.prepare import IMU_KEYS, first_valid_uls, imu_slots_used, prepare_sequence
+from nrio.training.prepare import IMU_KEYS, imu_slots_used, prepare_sequence
 
 
 def run_online(
@@ -30,6 +30,52 @@ def run_online(
     return run_online_many(model, [prep])[0]
 
 
+def start_state(model: RangingOdometry, x: dict[str, torch.Tensor], start_yaw_deg: float = 0.0):
+    """The state a run starts from at step ``x``: the step's ULS pose, levelled with its mean
+    specific force (IMU variants), optionally turned by ``start_yaw_deg`` (robustness studies:
+    bench/recovery.py)."""
+    R0 = x["uls_R_w"]
+    if start_yaw_deg:
+        yaw = torch.full(R0.shape[:1], math.radians(start_yaw_deg), dtype=R0.dtype)
+        R0 = yaw_rotmat(yaw) @ R0
+    f_b = None
+    if model.uses_imu:
+        f_b = model.filter.mean_specific_force(x["imu"], x["imu_mask"])
+    return model.initial_state(x["uls_pos_w"], R0, f_b=f_b, n_rot=x["n_rot"])
+
+
+def online_step(
+    model: RangingOdometry,
+    state: dict[str, torch.Tensor] | None,
+    started: torch.Tensor,
+    x: dict[str, torch.Tensor],
+    can_start: torch.Tensor,
+    start_yaw_deg: float = 0.0,
+):
+    """One step of B online runs: what the offline pass (`run_online_many`) and the
+    `Localizer` both run per step.
+
+    A run that has not started starts at this step where ``can_start`` [B] (its ULS pose is
+    valid and the step has a previous one, so that its duration and IMU samples are those of an
+    interval), from that pose (`start_state`); then every started run takes one
+    `RangingOdometry.step`. Returns the new state, which runs have started [B], and the poses
+    (p [B,3], R [B,3,3]): the estimate of a started run, the step's ULS pose of another (not an
+    estimate).
+    """
+    begin = ~started & can_start
+    now = started | begin
+    if bool(begin.any()) or state is None:
+        fresh = start_state(model, x, start_yaw_deg)
+        state = fresh if state is None else model.filter.select(started, state, fresh)
+    if not bool(now.any()):
+        return state, now, (x["uls_pos_w"], x["uls_R_w"])
+    state, _ = model.step(state, x)
+    keep = now[:, None]
+    p = torch.where(keep, state["p"], x["uls_pos_w"].to(state["p"].dtype))
+    R = torch.where(keep[..., None], state["R"], x["uls_R_w"].to(state["R"].dtype))
+    return state, now, (p, R)
+
+
 @torch.no_grad()
 def run_online_many(
     model: RangingOdometry,
@@ -37,13 +83,14 @@ def run_online_many(
     threads: int = 1,
     start_yaw_deg: float = 0.0,
 ) -> list[tuple[np.ndarray, np.ndarray]]:
-    """`run_online` over several sequences at once: one batched step per time step.
+    """`run_online` over several sequences at once: one batched `online_step` per time step.
 
     Sequences are padded to the longest (their last step repeated without ranges or IMU
     samples, and the results cut back), anchors, tags and IMU samples per step as in training
-    (`datamodules.collate_windows`). Each sequence still starts from its own first ULS pose
-    and never sees another's data (graphs do not connect items of a batch); the poses equal
-    the one-by-one pass to float precision (tested).
+    (`datamodules.collate_windows`). Each run starts at its first step after a valid ULS pose
+    (`online_step`) and never sees another's data (graphs do not connect items of a batch); the
+    poses equal the one-by-one pass to float precision (tested). A step is valid where its run
+    has started and it has ranges.
     """
     from datamodules.windows import collate_windows
 
@@ -62,25 +109,11 @@ def run_online_many(
         item.update({k: p[k] for k in STATIC_INPUTS})
         items.append(item)
     batch = collate_windows(items)
-    k0 = [first_valid_uls(p) for p in preps]
-    p0 = torch.stack([p["uls_pos_w"][k] for p, k in zip(preps, k0, strict=True)])
-    R0 = torch.stack([p["uls_R_w"][k] for p, k in zip(preps, k0, strict=True)])
-    f_b = None
-    if model.uses_imu:
-        f_b = torch.stack(
-            [
-                model.mean_specific_force(p["imu"][k], p["imu_mask"][k])
-                for p, k in zip(preps, k0, strict=True)
-            ]
-        )
-    if start_yaw_deg:  # a wrong start heading (robustness studies: bench/recovery.py)
-        yaw = torch.full((len(preps),), math.radians(start_yaw_deg), dtype=R0.dtype)
-        R0 = yaw_rotmat(yaw) @ R0
-    n_rot = torch.stack([p["n_rot"][k] for p, k in zip(preps, k0, strict=True)])
-    state = model.initial_state(p0, R0, f_b=f_b, n_rot=n_rot)
     static = {k: batch[k] for k in STATIC_INPUTS}
     B = len(preps)
     ps, Rs = torch.empty(B, T, 3), torch.empty(B, T, 3, 3)
+    started = torch.zeros(B, T, dtype=torch.bool)
+    state, now = None, torch.zeros(B, dtype=torch.bool)
     for k in range(T):
         x = dict(static)
         for key in keys:
@@ -88,8 +121,11 @@ def run_online_many(
         if "imu_mask" in x:  # this step's samples only (the rest is masked padding)
             s = imu_slots_used(x["imu_mask"])
             x.update({key: x[key][:, :s] for key in IMU_KEYS})
-        state, _ = model.step(state, x)
-        ps[:, k], Rs[:, k] = state["p"], state["R"]
+        can_start = x["uls_valid"] & (k > 0)
+        state, now, (ps[:, k], Rs[:, k]) = online_step(
+            model, state, now, x, can_start, start_yaw_deg
+        )
+        started[:, k] = now
     model.train(was_training)
     torch.set_num_threads(n_threads)
     out = []
@@ -97,7 +133,7 @@ def run_online_many(
         poses = pr_to_poses(ps[i, :n].double(), Rs[i, :n].double()).numpy()
         if not np.isfinite(poses).all():
             raise FloatingPointError(f"{model.name}: non-finite pose in an online pass ({i})")
-        out.append((poses, p["mask"].flatten(1).any(-1).numpy()))
+        out.append((poses, (started[i, :n] & p["mask"].flatten(1).any(-1)).numpy()))
     return out
 
 

@@ -162,12 +162,6 @@ def gt_velocity(seq: Sequence) -> np.ndarray:
     return np.stack([np.interp(seq.t, gt_t, v[:, i]) for i in range(3)], axis=-1)
 
 
-def first_valid_uls(prep: dict[str, Tensor]) -> int:
-    """Index of the first step whose ULS solution is valid (0 if none is)."""
-    valid = prep["uls_valid"].numpy()
-    return int(np.argmax(valid)) if valid.any() else 0
-
-
 def height_prior(seqs: list[Sequence]) -> tuple[float, float]:
     """Mean and std (m) of the ground-truth heights of ``seqs`` at their steps: what a model
     trained on these flights knows of a flight's height before its first range

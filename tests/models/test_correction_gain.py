@@ -43,11 +43,11 @@ def _step_input(prep, k):
 
 def _set_head(model, translation, log_var):
     """The graph's last layer outputs constants: a translation in N and the log-variances."""
-    last = model.graph_net.head[-1]
+    last = model.measurement.net.head[-1]
     torch.nn.init.zeros_(last.weight)
     with torch.no_grad():
         last.bias.zero_()
-        last.bias[:3] = torch.as_tensor(translation) / model.length_scale
+        last.bias[:3] = torch.as_tensor(translation) / model.measurement.length_scale
         last.bias[6:9] = log_var
 
 
@@ -64,7 +64,7 @@ def test_the_gain_is_the_variance_ratio_and_the_variance_is_carried(prep):
     model = _model()
     _set_head(model, [0.3, -0.2, 0.1], log_var=0.0)  # S = residual_scale^2 = 0.01 m^2
     state = _start(model, prep, 5, sigma=0.2)
-    q = torch.nn.functional.softplus(model.process_noise_raw)
+    q = torch.nn.functional.softplus(model.filter.process_noise_raw)
     dt = prep["step_dt"][6]
     P = 0.04 + q * dt  # the prior's variance after the step's growth
     new, out = model.step(state, _step_input(prep, 6))
@@ -100,7 +100,7 @@ def test_a_step_without_ranges_keeps_its_prior_and_grows_the_variance(prep):
     x = _step_input(prep, 6)
     x["mask"] = torch.zeros_like(x["mask"])
     new, out = model.step(state, x)
-    q = torch.nn.functional.softplus(model.process_noise_raw)
+    q = torch.nn.functional.softplus(model.filter.process_noise_raw)
     torch.testing.assert_close(new["P"][0], 0.01 + q * prep["step_dt"][6])
     torch.testing.assert_close(out["gain"], torch.zeros_like(out["gain"]))
 
@@ -113,7 +113,7 @@ def test_an_untrained_model_returns_its_prior_and_online_starts_from_start_pos_s
     s_plain = plain.initial_state(prep["gt_p_w"][:1], prep["gt_R_w"][:1])
     s_gain = model.initial_state(prep["gt_p_w"][:1], prep["gt_R_w"][:1])
     # the same inertial net (same seed) and a zero head: both give the IMU prior
-    plain.inertial.load_state_dict(model.inertial.state_dict())
+    plain.filter.inertial.load_state_dict(model.filter.inertial.state_dict())
     _, a = plain.step(s_plain, _step_input(prep, 1))
     _, b = model.step(s_gain, _step_input(prep, 1))
     torch.testing.assert_close(a["p_w"], b["p_w"])
@@ -121,17 +121,17 @@ def test_an_untrained_model_returns_its_prior_and_online_starts_from_start_pos_s
 
 def test_gradients_reach_the_process_noise_and_the_variance_head(prep):
     model = _model()
-    torch.nn.init.normal_(model.graph_net.head[-1].weight, std=0.1)
-    torch.nn.init.normal_(model.graph_net.head[-1].bias, std=0.1)
+    torch.nn.init.normal_(model.measurement.net.head[-1].weight, std=0.1)
+    torch.nn.init.normal_(model.measurement.net.head[-1].bias, std=0.1)
     state = _start(model, prep, 0, sigma=0.5)
     loss = 0.0
     for k in range(1, 8):
         state, out = model.step(state, _step_input(prep, k))
         loss = loss + ((out["p_w"] - prep["gt_p_w"][k]) ** 2).sum()
     loss.backward()
-    assert model.process_noise_raw.grad is not None
-    assert model.process_noise_raw.grad.abs().sum() > 0
-    assert model.graph_net.head[-1].weight.grad[6:9].abs().sum() > 0
+    assert model.filter.process_noise_raw.grad is not None
+    assert model.filter.process_noise_raw.grad.abs().sum() > 0
+    assert model.measurement.net.head[-1].weight.grad[6:9].abs().sum() > 0
 
 
 def test_bad_settings_are_clear_errors():

@@ -51,7 +51,9 @@ def _gn(model, prep, k, offset, sigma):
     R_n = rotations_w_to_n(prep["gt_R_w"][k : k + 1], Rn)
     anchors_n = points_w_to_n(x["anchors_w"], c[:, None], Rn[:, None])
     var = torch.full_like(p_n, sigma**2)
-    step, post = model._gn_step(x, *model._prior_geometry(x, p_n, R_n, anchors_n), var)
+    step, post = model.measurement._gn_step(
+        x, *model.measurement._prior_geometry(x, p_n, R_n, anchors_n), var
+    )
     truth_n = points_w_to_n(prep["gt_p_w"][k : k + 1], c, Rn)
     return step, post, truth_n - p_n, var, x
 
@@ -73,7 +75,9 @@ def test_without_ranges_the_step_is_zero_and_the_variance_the_prior(exact):
     x = dict(x, mask=torch.zeros_like(x["mask"]))
     p_n = torch.zeros(1, 3, dtype=torch.float64)
     R_n = torch.eye(3, dtype=torch.float64)[None]
-    step, post = model._gn_step(x, *model._prior_geometry(x, p_n, R_n, x["anchors_w"]), var)
+    step, post = model.measurement._gn_step(
+        x, *model.measurement._prior_geometry(x, p_n, R_n, x["anchors_w"]), var
+    )
     assert (step == 0).all()
     torch.testing.assert_close(post, var)
 
@@ -82,7 +86,7 @@ def test_a_model_with_it_has_six_more_body_inputs_and_trains(exact):
     base, gn = _model(), _model(prior_gn_step=True)
 
     def body_inputs(m):
-        return m.graph_net.encoders["body"][0].in_features
+        return m.measurement.net.encoders["body"][0].in_features
 
     assert body_inputs(gn) == body_inputs(base) + 6
     state = _start(gn, exact, 0, 0.5)
@@ -91,7 +95,7 @@ def test_a_model_with_it_has_six_more_body_inputs_and_trains(exact):
         state, out = gn.step(state, _step_input(exact, k))
         loss = loss + (out["p_w"] - exact["gt_p_w"][k : k + 1]).square().sum()
     loss.backward()
-    grads = [p.grad for p in gn.graph_net.parameters() if p.grad is not None]
+    grads = [p.grad for p in gn.measurement.net.parameters() if p.grad is not None]
     assert grads and all(torch.isfinite(g).all() for g in grads)
     assert sum(float(g.abs().sum()) for g in grads) > 0
 

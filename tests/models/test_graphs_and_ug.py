@@ -37,7 +37,7 @@ def _model(use_ls=True, **kw):
     net = functools.partial(UWBGraphNet, hidden=16, heads=2, layers=4)
     m = RangingOdometry(net, name="ulsg" if use_ls else "ug", use_ls=use_ls, **kw)
     # start from a non-trivial head so that outputs depend on the inputs
-    torch.nn.init.normal_(m.graph_net.head[-1].weight, std=0.1)
+    torch.nn.init.normal_(m.measurement.net.head[-1].weight, std=0.1)
     return m
 
 

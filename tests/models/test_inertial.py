@@ -105,8 +105,8 @@ def test_padding_samples_changes_nothing(flight):
 def test_ir_rollout_gradients_reach_both_networks(flight, use_ls):
     _, prep = flight
     model = _ir_model(use_ls).double()
-    torch.nn.init.normal_(model.graph_net.head[-1].weight, std=0.1)
-    torch.nn.init.normal_(model.inertial.delta_head[-1].weight, std=0.1)
+    torch.nn.init.normal_(model.measurement.net.head[-1].weight, std=0.1)
+    torch.nn.init.normal_(model.filter.inertial.delta_head[-1].weight, std=0.1)
     B, K = 2, 6
     batch = {k: torch.stack([prep[k][s : s + K] for s in (0, 40)]) for k in model.step_inputs}
     batch.update(
@@ -123,11 +123,11 @@ def test_ir_rollout_gradients_reach_both_networks(flight, use_ls):
     assert out["delta_w"].shape == (B, K, 3)
     loss = (out["p_n"] ** 2).sum() + (out["delta_w"] ** 2).sum()
     loss.backward()
-    for part in (model.graph_net, model.inertial):
+    for part in (model.measurement.net, model.filter.inertial):
         grads = [p.grad for p in part.parameters() if p.grad is not None]
         assert grads and all(torch.isfinite(g).all() for g in grads)
         assert any(g.abs().sum() > 0 for g in grads)
-    assert model.velocity_gain_logit.grad is not None
+    assert model.filter.velocity_gain_logit.grad is not None
 
 
 def test_ir_online_pass_is_finite_and_causal(flight):
@@ -151,14 +151,14 @@ def test_carried_velocity_and_bias_stay_bounded(flight):
     """A wildly wrong graph correction cannot grow the IR state without bound."""
     _, prep = flight
     model = _ir_model(True, feat_dim=4).double()
-    torch.nn.init.normal_(model.graph_net.head[-1].weight, std=50.0)  # absurd corrections
+    torch.nn.init.normal_(model.measurement.net.head[-1].weight, std=50.0)  # absurd corrections
     state = model.initial_state(prep["gt_p_w"][:1], prep["gt_R_w"][:1])
     static = {k: prep[k][None] for k in ("anchors_w", "tags_b", "tag_valid", "planar", "height")}
     for k in range(40):
         x = dict(static, **{key: prep[key][k][None] for key in model.step_inputs})
         state, _ = model.step(state, x)
-    assert state["v"].norm() <= model.max_speed + 1e-9
-    assert state["b"].abs().max() <= model.max_accel_bias + 1e-12
+    assert state["v"].norm() <= model.filter.max_speed + 1e-9
+    assert state["b"].abs().max() <= model.filter.max_accel_bias + 1e-12
 
 
 def test_rotation_correction_none_keeps_the_ir_orientation(flight):
@@ -166,14 +166,14 @@ def test_rotation_correction_none_keeps_the_ir_orientation(flight):
     the IR's prior (the previous orientation turned by the integrated gyro) alone."""
     _, prep = flight
     model = _ir_model(True).double()
-    torch.nn.init.normal_(model.graph_net.head[-1].weight, std=0.1)
+    torch.nn.init.normal_(model.measurement.net.head[-1].weight, std=0.1)
     x = {k: prep[k][10:11] for k in model.step_inputs}
     x.update({k: prep[k][None] for k in ("anchors_w", "tags_b", "tag_valid", "planar", "height")})
     state = model.initial_state(prep["gt_p_w"][9:10], prep["gt_R_w"][9:10], prep["gt_v_w"][9:10])
     _, with_graph = model.step(state, x)
     model.rotation_correction = "none"
     _, without = model.step(state, x)
-    ir = model.inertial(
+    ir = model.filter.inertial(
         x["imu"],
         x["imu_dt"],
         x["imu_mask"],
@@ -216,30 +216,32 @@ def test_ranging_yaw_step_turns_back_to_the_true_heading(flight, err):
     ranges it lands within a tenth of the error of the truth (the opposite sign, near size)."""
     _, prep = flight
     model = _ir_model(True).double()
-    model.heading_gain, model.max_heading_step = 1.0, 1.0
+    model.filter.heading_gain, model.filter.max_heading_step = 1.0, 1.0
     x, p, R = _frame_at_truth(prep, 20, err, model)
-    step = math.degrees(model._ranging_yaw_step(x, p, R).item())
+    step = math.degrees(model.filter._ranging_yaw_step(x, p, R).item())
     assert abs(step + err) < 0.1 * abs(err), (err, step)
-    model.heading_gain = 0.05
-    assert math.degrees(model._ranging_yaw_step(x, p, R).item()) == pytest.approx(0.05 * step)
+    model.filter.heading_gain = 0.05
+    assert math.degrees(model.filter._ranging_yaw_step(x, p, R).item()) == pytest.approx(
+        0.05 * step
+    )
 
 
 def test_ranging_yaw_step_is_bounded_robust_and_zero_without_ranges(flight):
     _, prep = flight
     model = _ir_model(True).double()
-    model.heading_gain, model.max_heading_step = 1.0, 1.0
+    model.filter.heading_gain, model.filter.max_heading_step = 1.0, 1.0
     x, p, R = _frame_at_truth(prep, 20, 6.0, model)
-    clean = model._ranging_yaw_step(x, p, R).item()
+    clean = model.filter._ranging_yaw_step(x, p, R).item()
     nlos = dict(x, ranges=x["ranges"].clone())
     nlos["ranges"][0, 0, 0] += 3.0  # one NLOS range, 3 m long
-    robust = model._ranging_yaw_step(nlos, p, R).item()
-    model.heading_huber = 1e3  # no down-weighting: plain least squares
-    plain = model._ranging_yaw_step(nlos, p, R).item()
+    robust = model.filter._ranging_yaw_step(nlos, p, R).item()
+    model.filter.heading_huber = 1e3  # no down-weighting: plain least squares
+    plain = model.filter._ranging_yaw_step(nlos, p, R).item()
     assert abs(robust - clean) < 0.5 * abs(plain - clean)
     none = dict(x, mask=torch.zeros_like(x["mask"]))
-    assert model._ranging_yaw_step(none, p, R).item() == 0.0
-    model.max_heading_step = 0.01
-    assert model._ranging_yaw_step(x, p, R).abs().item() == pytest.approx(0.01)
+    assert model.filter._ranging_yaw_step(none, p, R).item() == 0.0
+    model.filter.max_heading_step = 0.01
+    assert model.filter._ranging_yaw_step(x, p, R).abs().item() == pytest.approx(0.01)
 
 
 def test_ranging_heading_recovers_a_wrong_start_online(flight):
@@ -251,7 +253,7 @@ def test_ranging_heading_recovers_a_wrong_start_online(flight):
     errors = {}
     for mode in ("none", "ranging"):
         model.rotation_correction = mode
-        model.heading_gain = 0.1
+        model.filter.heading_gain = 0.1
         R0 = (
             yaw_rotmat(torch.tensor([math.radians(30.0)], dtype=torch.float64)) @ prep["gt_R_w"][:1]
         )

@@ -74,6 +74,7 @@ def test_unknown_keys_are_rejected_by_hydra_struct_mode(override):
         ("model.graph_net.hidden=wide", "model.graph_net.hidden", "integer"),
         ("+model.graph_net.head=2", "model.graph_net.head", "unknown key"),
         ("model.graph_layout=fast", "model.graph_layout", "'padded'"),
+        ("model.frame=body", "model.frame", "'world'"),
         ("loss.lambda_rel=-1", "loss.lambda_rel", ">= 0"),
         ("+loss.lambda_abs=1", "loss.lambda_abs", "unknown key"),
         ("data.resample_hz=0", "data.resample_hz", "> 0"),

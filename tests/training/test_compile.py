@@ -42,7 +42,7 @@ def _module(compile_: bool) -> NRIOModule:
     model = RangingOdometry(
         net, name="ir_ulsg", inertial=ir, use_ls=True, correction_gain="learned"
     )
-    torch.nn.init.normal_(model.graph_net.head[-1].weight, std=0.1)  # not the zero init
+    torch.nn.init.normal_(model.measurement.net.head[-1].weight, std=0.1)  # not the zero init
     return NRIOModule(
         model,
         CombinedLoss(rot_weight=0.3),

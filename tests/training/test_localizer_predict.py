@@ -82,9 +82,7 @@ def test_localizer_streams_the_same_poses_as_the_offline_pass(trained):
     model, info = load_model(ckpt)
     assert model.name == "ir_ulsg" and model.uses_imu
     offline, _ = run_online(model, prepare_sequence(seq, info["prior_uls"]))
-    loc = Localizer.from_checkpoint(
-        ckpt, seq.anchors_w, seq.tags_b, first_step_dt=step_durations(seq.t)[0]
-    )
+    loc = Localizer.from_checkpoint(ckpt, seq.anchors_w, seq.tags_b)
     np.testing.assert_allclose(stream(loc, seq), offline, atol=2e-4)
     assert loc.valid
 
@@ -117,7 +115,6 @@ def test_localizer_assembles_asynchronous_ranges_as_the_offline_pass(trained):
         ckpt,
         raw.anchors_w,
         raw.tags_b,
-        first_step_dt=step_durations(steps.t)[0],
         resample_hz=10.0,
         resample_max_age_s=0.15,
     )
@@ -196,15 +193,17 @@ def test_online_pass_from_a_turned_start(trained):
 
     root, ckpt = trained
     model, info = load_model(ckpt)
-    model.graph_net.head[-1].weight.data.zero_()
-    model.graph_net.head[-1].bias.data.zero_()
+    model.measurement.net.head[-1].weight.data.zero_()
+    model.measurement.net.head[-1].bias.data.zero_()
     prep = prepare_sequence(read_sequence(root / "a"), info["prior_uls"])
-    (plain, _), (turned, _) = (
+    (plain, valid), (turned, _) = (
         run_online_many(model, [prep], start_yaw_deg=d)[0] for d in (0.0, 90.0)
     )
-    dyaw = np.degrees(quat_to_yaw(turned[:3, 3:7]) - quat_to_yaw(plain[:3, 3:7]))
+    assert not valid[0] and valid[1]  # the run starts at the second step (an interval)
+    np.testing.assert_allclose(turned[0], plain[0])  # before it: the ULS pose, not turned
+    dyaw = np.degrees(quat_to_yaw(turned[1:4, 3:7]) - quat_to_yaw(plain[1:4, 3:7]))
     np.testing.assert_allclose((dyaw + 180) % 360 - 180, 90.0, atol=0.05)
-    np.testing.assert_allclose(turned[0, :3], plain[0, :3], atol=1e-5)
+    np.testing.assert_allclose(turned[1, :3], plain[1, :3], atol=1e-5)
 
 
 def test_predict_with_another_rotation_correction(trained, tmp_path):
@@ -222,7 +221,9 @@ def test_predict_with_another_rotation_correction(trained, tmp_path):
         return (out / "trajectories" / "ir_ulsg" / "test" / "c.tum").read_text()
 
     assert predict_with("rotation_correction=ranging") != predict_with()
-    with pytest.raises(ConfigError, match="rotation_correction: rotation_correction must be"):
+    with pytest.raises(
+        ConfigError, match="rotation_correction: model ir_ulsg: rotation_correction must be"
+    ):
         predict_with("rotation_correction=yaw")
 
 
@@ -284,20 +285,18 @@ def test_a_learned_gain_run_trains_loads_and_streams_like_its_offline_pass(
     assert model.learned_gain
     saved = torch.load(ckpt, map_location="cpu", weights_only=False)
     torch.testing.assert_close(
-        model.process_noise_raw, saved["state_dict"]["model.process_noise_raw"]
+        model.filter.process_noise_raw, saved["state_dict"]["model.filter.process_noise_raw"]
     )
     groups = saved["optimizer_states"][0]["param_groups"]
     assert [g["initial_lr"] for g in groups] == pytest.approx([1e-3, 1e-3])
     assert groups[1]["weight_decay"] == 0.0 and len(groups[1]["params"]) == 1
-    assert model.start_height_prior == bool(extra)
+    assert model.filter.start_height_prior == bool(extra)
     if extra:
         z = read_sequence(root / "a").gt_at_steps()[:, 2]
         torch.testing.assert_close(
-            model.start_height, torch.tensor([z.mean(), z.std()], dtype=torch.float32)
+            model.filter.start_height, torch.tensor([z.mean(), z.std()], dtype=torch.float32)
         )
     seq = read_sequence(root / "c")
     offline, _ = run_online(model, prepare_sequence(seq, info["prior_uls"]))
-    loc = Localizer.from_checkpoint(
-        ckpt, seq.anchors_w, seq.tags_b, first_step_dt=step_durations(seq.t)[0]
-    )
+    loc = Localizer.from_checkpoint(ckpt, seq.anchors_w, seq.tags_b)
     np.testing.assert_allclose(stream(loc, seq), offline, atol=2e-4)

@@ -22,7 +22,7 @@ from nrio.geometry.poses import tag_positions_w
 from nrio.localizer import Localizer, load_model
 from nrio.lsq.bias import PairBias, range_errors
 from nrio.training.online import run_online
-from nrio.training.prepare import prepare_sequence, step_durations
+from nrio.training.prepare import prepare_sequence
 from tests.training.test_localizer_predict import _train_overrides, stream
 
 # the installation's constant bias per pair (m), the same in every sequence, as real hardware
@@ -175,7 +175,6 @@ def test_localizer_needs_the_ids_and_then_streams_the_offline_poses(trained):
         seq.tags_b,
         seq.tag_ids,
         seq.anchor_ids,
-        first_step_dt=step_durations(seq.t)[0],
     )
     np.testing.assert_allclose(stream(loc, seq), offline, atol=2e-4)
 
