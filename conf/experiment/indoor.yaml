@@ -11,10 +11,8 @@ windows:
 trainer:
   max_epochs: 10
 module:
-  # Start windows with heading errors so that the model learns to fix them. 15 degrees left
-  # two of six runs unable to find a lost heading (a 180-degree flip for seconds on mid; from a
-  # turned start on val: bench/recovery.py); 30 recovers from any start heading in 0.1 s at the
-  # same val error (3 seeds each, docs/results/README.md).
+  # Start windows with heading errors so that the model learns to fix them (why 30 degrees:
+  # docs/results/log/training-setup.md; measured with bench/recovery.py).
   init_yaw_sigma_deg: 30.0
 model:
   length_scale: 3.0          # metres: the anchors span ~7 m x 6 m

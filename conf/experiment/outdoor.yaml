@@ -16,10 +16,7 @@ windows:
   batch_size: 32
   val_window: 400    # 20 s validation windows (batched)
 trainer:
-  # 30 epochs (was 10): at 10 the val error was still falling; IR-ULSG seed 0, val xyz 0.248 m
-  # at 10 epochs, 0.180 m at 30 (rotation 26 -> 8.4 deg), 0.181 m with 3x the training flights
-  # at 10 (docs/results/README.md). 14 min on 2 cores shared by two runs.
-  max_epochs: 30
+  max_epochs: 30   # why 30: docs/results/log/training-setup.md
 module:
   compile: true              # the training step through torch.compile (docs/training.md)
   init_pos_sigma: 0.5

@@ -102,8 +102,6 @@ anchor_loss:
 
 splits:                     # sequences per split and their durations (s)
   train: {count: 8, duration: 120.0, anchor_loss: random}
-  # val: 4 flights (was 2): with 2 the val error of one run moved by 2x between epochs and
-  # disagreed with test by as much (IR-UG seeds 0-2 at 5d0405f: val 1.05 / 0.86 / 0.48 m, test
-  # 0.52 / 0.54 / 0.55 m), too few to choose checkpoints or configs on
+  # val: 4 flights, enough to choose checkpoints and configs on (docs/results/log/training-setup.md)
   val: {count: 4, duration: 180.0, anchor_loss: windows}
   test: {count: 4, duration: 180.0, anchor_loss: windows}

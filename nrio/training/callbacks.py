@@ -17,7 +17,7 @@ class EpochSummary(L.Callback):
     """Logs ``epoch N/M (s): train/loss=… val/ape_xy_rmse=…`` at the end of every training
     epoch, so that batch logs without a live progress bar still show how training goes. The
     epoch's validation runs before its training metrics are reduced, so only this hook sees
-    both of the epoch's own (until session 17 the line showed the previous epoch's)."""
+    both of the epoch's own."""
 
     def __init__(self, keys: tuple[str, ...] = ("train/loss_epoch", "val/loss", "val/ape_xy_rmse")):
         self.keys = keys
