@@ -59,13 +59,32 @@ from nrio.training.online import online_step
 from nrio.training.prepare import imu_sample_weights
 
 CHECKPOINT_KEY = "nrio"  # what NRIOModule adds to its checkpoints: the model's config
+PRETRAINED = "pretrained:"  # ckpt=pretrained:NAME, a checkpoint of nrio/resources/pretrained
+PRETRAINED_DIR = Path(__file__).resolve().parent / "resources" / "pretrained"
+
+
+def pretrained_names() -> list[str]:
+    """The checkpoints shipped with the package (``pretrained:<name>``)."""
+    return sorted(p.stem for p in PRETRAINED_DIR.glob("*.ckpt"))
+
+
+def checkpoint_path(ckpt: str | Path) -> Path:
+    """The file of ``ckpt``: a path, or ``pretrained:<name>`` for a shipped checkpoint."""
+    text = str(ckpt)
+    if not text.startswith(PRETRAINED):
+        return Path(ckpt)
+    name = text[len(PRETRAINED) :]
+    if name not in pretrained_names():
+        raise ValueError(f"no pretrained checkpoint {name!r}; shipped: {pretrained_names()}")
+    return PRETRAINED_DIR / f"{name}.ckpt"
 
 
 def load_model(path: str | Path) -> tuple[RangingOdometry, dict]:
-    """The trained model of a checkpoint written by ``nrio-train`` and its saved config."""
+    """The trained model of a checkpoint written by ``nrio-train`` (a path, or
+    ``pretrained:<name>``) and its saved config."""
     from nrio.training.checkpoint_io import CorruptCheckpointError, load_checkpoint
 
-    path = Path(path)
+    path = checkpoint_path(path)
     if not path.is_file():
         raise FileNotFoundError(f"checkpoint {path} does not exist")
     try:
@@ -171,6 +190,7 @@ class Localizer:
         per-pair biases (and anchor offsets, ``installation``) are looked up by them."""
         model, info = load_model(path)
         kw.setdefault("uls", info.get("prior_uls") or {})
+        path = checkpoint_path(path)
         for key, value in (info.get("steps") or {}).items():  # the training's step assembly
             kw.setdefault(key, value)
         bias = PairBias.from_records(info.get("range_bias"))
@@ -186,6 +206,12 @@ class Localizer:
             # range_bias=installation: the anchors where the training fitted them
             anchors_w = np.asarray(anchors_w, np.float64) + bias.anchor_offsets_for(anchor_ids)
         return cls(model, anchors_w, tags_b, **kw)
+
+    @classmethod
+    def from_pretrained(cls, name: str, anchors_w, tags_b, **kw) -> Localizer:
+        """A checkpoint shipped with the package (`pretrained_names`: ``indoor_ug``,
+        ``indoor_ulsg``, trained on the indoor dataset) as a Localizer; as `from_checkpoint`."""
+        return cls.from_checkpoint(f"{PRETRAINED}{name}", anchors_w, tags_b, **kw)
 
     def reset(self) -> None:
         """Forget the past: the next step starts again from ULS."""

@@ -20,7 +20,7 @@ from nrio.data.splits import load_splits
 from nrio.evaluation.compare import trained_run
 from nrio.evaluation.report import print_table
 from nrio.evaluation.runner import evaluate_method, write_json
-from nrio.localizer import load_model
+from nrio.localizer import checkpoint_path, load_model
 from nrio.training.online import ModelMethod, checked_rotation_correction
 
 log = logging.getLogger("nrio.predict")
@@ -56,7 +56,7 @@ def run(cfg: DictConfig, out_dir: Path) -> dict[str, float]:
     )
     write_json(out_dir / "metrics.json", metrics)
     record = OmegaConf.to_container(cfg, resolve=True)
-    record["trained"] = trained_run(cfg.ckpt, model.name)  # nrio-compare groups by it
+    record["trained"] = trained_run(checkpoint_path(cfg.ckpt), model.name)  # for nrio-compare
     (out_dir / "config.yaml").write_text(OmegaConf.to_yaml(OmegaConf.create(record)))
     n = sum(len(v) for v in trajectories.values())
     with_gt = sum(s.has_gt for seqs in data.values() for s in seqs)

@@ -29,7 +29,7 @@ anchors' plane. Each frame is solved a second time from its first solution refle
 that plane, and `resolve_mirror` keeps the image that explains the ranges clearly better, the
 ``side`` prior's on a tie, or flags the frame ``STATUS_AMBIGUOUS``.
 
-Backends: with numba (``pip install numba`` or the ``fast`` extra; `AVAILABLE`) these functions
+Backends: with numba (a dependency of nrio; `AVAILABLE`) these functions
 are compiled (``cache=True``: numba's cache next to this file, or per process where no cache
 directory is writable; a first compilation takes about half a minute). ``kernels("numpy")`` is
 this same source run by the interpreter (milliseconds per frame): the fallback without numba,

@@ -151,6 +151,18 @@ def load_checkpoint(path: str | Path, map_location="cpu", weights_only: bool | N
     return ckpt
 
 
+def strip_checkpoint(src: str | Path, dst: str | Path) -> Path:
+    """A copy of the checkpoint ``src`` with what inference needs alone (the weights and the
+    ``nrio`` entry: the model's config, its ULS prior options, range biases, step assembly),
+    without the optimizer and callback states: the checkpoints shipped with the package."""
+    ckpt = load_checkpoint(src)
+    slim = {"state_dict": ckpt["state_dict"], "nrio": ckpt.get("nrio")}
+    dst = Path(dst)
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    torch.save(slim, dst)
+    return dst
+
+
 def checkpoint_candidates(ckpt_dir: str | Path) -> list[Path]:
     """The ``*.ckpt`` and ``*.ckpt.prev`` files of a directory, newest first (``last`` on ties)."""
     d = Path(ckpt_dir)
