@@ -56,18 +56,19 @@ def _keys() -> set[str]:
     return keys
 
 
-@pytest.mark.parametrize("doc, path", _mentions(PATH))
+# a pattern such as docs/results/<scene>/ names no one path
+PATHS = [(doc, p) for doc, p in _mentions(PATH) if "<" not in p and "*" not in p]
+OPTIONS = [(doc, o) for doc, o in _mentions(OPTION) if o not in REFUSED_EXAMPLES]
+
+
+@pytest.mark.parametrize("doc, path", PATHS)
 def test_every_path_the_docs_name_exists(doc, path):
     target = path.rstrip("/.")
-    if "<" in target or "*" in target:  # a pattern such as docs/results/<scene>/
-        pytest.skip("a pattern")
     assert (ROOT / target).exists(), f"{doc} names {path}, which does not exist"
 
 
-@pytest.mark.parametrize("doc, option", _mentions(OPTION))
+@pytest.mark.parametrize("doc, option", OPTIONS)
 def test_every_option_the_docs_name_is_a_config_key(doc, option):
-    if option in REFUSED_EXAMPLES:
-        pytest.skip("an example of a refused key")
     keys = _keys()
     # a key under a mapping that takes any entry (trainer.*: lightning.Trainer's arguments)
     free = ("trainer.", "baselines.", "callbacks.")
