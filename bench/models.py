@@ -8,7 +8,7 @@ latency: `nrio.localizer.Localizer.step` (batch 1, one thread, after 100 warm-up
     best of the replays (the cost without preemption by other processes). Two geometries:
     8 anchors x 3 tags (the simulated indoor scene, its test flight, with IMU) and 9 anchors x
     4 tags (the simulated tunnel, every tag ranging the 9 anchors nearest to the body). A
-    "before" row per variant runs the previous code path (PyG modules, batched torch ULS).
+    "before" row per variant runs the reference code path (the PyG modules).
     Targets: p50 <= 2 ms (UG, ULSG), <= 3 ms (IR-ULSG).
 throughput: training steps (`NRIOModule.augmented`: the augmentations; + forward + loss +
     backward + AdamW step) on the default
@@ -51,7 +51,7 @@ from _results import machine, nearest_anchors, update_section  # noqa: E402
 from nrio.config import config_dir  # noqa: E402
 from nrio.geometry.poses import tag_positions_w  # noqa: E402
 from nrio.localizer import Localizer  # noqa: E402
-from nrio.lsq.frame import resolve_backend  # noqa: E402
+from nrio.lsq.core import resolve_backend  # noqa: E402
 from nrio.sim.generate import Simulator  # noqa: E402
 from nrio.training.prepare import step_durations  # noqa: E402
 
@@ -170,10 +170,8 @@ def bench_latency(repeats: int, quick: bool) -> list[dict]:
             r = time_localizer(model, seq, uls, repeats, max_steps=300 if quick else None)
             rows.append({"geometry": geo, "variant": variant, "path": "fast", **r})
             print(rows[-1], flush=True)
-            model.measurement.net.fast = False  # the previous path: PyG modules + batched torch ULS
-            r = time_localizer(
-                model, seq, uls, 1, max_steps=100 if quick else 300, uls_solver="torch"
-            )
+            model.measurement.net.fast = False  # the reference path: the PyG modules
+            r = time_localizer(model, seq, uls, 1, max_steps=100 if quick else 300)
             rows.append({"geometry": geo, "variant": variant, "path": "before", **r})
             print(rows[-1], flush=True)
     return rows
@@ -203,12 +201,12 @@ def write_latency(rows: list[dict], repeats: int) -> None:
         "simulated indoor test flight (20 Hz, IMU); 9 x 4: the simulated tunnel test flight, "
         "each tag ranging the 9 anchors nearest to the body (coplanar anchors: ULS solves each "
         "step twice, for the pose and its mirror image). fast: this code; before: the PyG "
-        "modules and the batched torch ULS on one frame (one replay of fewer steps). Raw: all "
+        "modules (one replay of fewer steps). Raw: all "
         f"timings of {repeats} replays; best-of: per step the fastest replay (the cost without "
         "preemption by the other processes of this shared machine; 'met' judges it); of which "
         "ULS: the one-frame ULS solve inside those best-of steps (UG does not solve it once "
-        "running; the 'before' path's torch ULS is not split out). One-frame ULS backend: "
-        f"{resolve_backend()} (`nrio.lsq.frame`, NRIO_FRAME_BACKEND). "
+        "running). One-frame ULS backend: "
+        f"{resolve_backend()} (`nrio.lsq.core`, NRIO_FRAME_BACKEND). "
         f"Machine: {machine()}.\n\n" + "\n".join(lines),
     )
 

@@ -31,9 +31,8 @@ tags and anchors, in the order of ``tags_b`` / ``anchors_w``, to look its biases
 ``range_bias=installation`` the surveyed ``anchors_w`` are moved by the offsets the training
 fitted.
 
-The one-frame ULS is `nrio.lsq.frame.FrameSolver.solve_uls`: the least-squares core of
-`solve_poses` (`nrio.lsq.core`) on the one frame, without tensors in or out
-(``uls_solver="torch"`` calls `solve_poses` on it instead).
+The one-frame ULS is `nrio.lsq.frame.FrameSolver.solve_uls`: the least-squares problem of
+`solve_poses` on the one frame, without tensors in or out.
 """
 
 from __future__ import annotations
@@ -42,7 +41,6 @@ import math
 from pathlib import Path
 
 import numpy as np
-import roma
 import torch
 from hydra.utils import instantiate
 
@@ -51,9 +49,8 @@ from nrio.data.steps import RangeHold
 from nrio.data.steps import check_options as check_step_options
 from nrio.geometry.nominal import NominalFrameTracker
 from nrio.lsq.bias import PairBias
-from nrio.lsq.core import matrix_to_quat, quat_to_matrix
+from nrio.lsq.core import STATUS_OK, matrix_to_quat, quat_to_matrix
 from nrio.lsq.frame import FrameSolver
-from nrio.lsq.uls import STATUS_OK, solve_poses
 from nrio.models.fusion import RangingOdometry
 from nrio.training.online import online_step
 from nrio.training.prepare import imu_sample_weights
@@ -117,8 +114,6 @@ class Localizer:
         uls: keyword arguments of the ULS prior (`solve_poses`; the training run's
             ``prior_uls``).
         max_imu_gap: integration weight cap of one IMU sample (as `imu_per_step`).
-        uls_solver: ``"frame"`` (`FrameSolver.solve_uls`, default) or ``"torch"``
-            (`solve_poses` on one frame: the same solve, with tensors in and out).
         range_bias: [M, A] bias (m) removed from every range before the model reads it, for a
             model trained with ``range_bias`` (`from_checkpoint` builds it from the
             checkpoint's table and the tag and anchor ids).
@@ -136,7 +131,6 @@ class Localizer:
         uls: dict | None = None,
         body_side: str | None = None,
         max_imu_gap: float = 0.1,
-        uls_solver: str = "frame",
         range_bias: np.ndarray | None = None,
         resample_hz: float | None = None,
         resample_max_age_s: float = 0.25,
@@ -164,18 +158,17 @@ class Localizer:
             "planar": torch.tensor([self.planar]),
             "height": torch.tensor([float(height or 0.0)], dtype=f),
         }
-        self._anchors_t = torch.from_numpy(self.anchors_w)
-        self._tags_t = torch.from_numpy(self.tags_b)
-        if uls_solver not in ("frame", "torch"):
-            raise ValueError(f"uls_solver must be 'frame' or 'torch', not {uls_solver!r}")
-        self.uls_solver = uls_solver
         self._no_uls = (
             torch.zeros(1, 7, dtype=torch.float64),
             torch.eye(3, dtype=f)[None],
             torch.zeros(1, dtype=torch.bool),
         )
-        if uls_solver == "frame":
-            self._frame = _FrameULS(self.anchors_w, self.tags_b, self.planar, height, self.uls)
+        kw = {k: v for k, v in self.uls.items() if k != "dtype"}  # dtype: of solve_poses' outputs
+        if kw.pop("init", None) is not None:
+            raise ValueError("the Localizer's ULS starts from its linear initialisation")
+        self._uls = FrameSolver(
+            self.anchors_w, self.tags_b, planar=self.planar, height=height, **kw
+        )
         if resample_hz is not None:
             check_step_options(resample_hz, resample_max_age_s)
         self.resample_hz, self.resample_max_age_s = resample_hz, float(resample_max_age_s)
@@ -318,23 +311,11 @@ class Localizer:
         if self.state is not None and not self.model.use_ls:
             # UG / IR-UG read the ULS pose only to start from: no solve once running.
             uls_pose, uls_R, uls_valid = self._no_uls
-        elif self.uls_solver == "frame":
-            pose, ok = self._frame.solve(ranges, mask)
+        else:
+            pose, status, _, _ = self._uls.solve_uls(ranges, mask)
             uls_pose = torch.from_numpy(pose)[None]
             uls_R = torch.from_numpy(quat_to_matrix(pose[3:])).to(f)[None]
-            uls_valid = torch.tensor([ok])
-        else:
-            uls = solve_poses(
-                torch.from_numpy(ranges)[None],
-                torch.from_numpy(mask)[None],
-                self._anchors_t,
-                self._tags_t,
-                planar=self.planar,
-                height=self.height,
-                **self.uls,
-            )
-            uls_pose, uls_valid = uls.poses, uls.valid
-            uls_R = roma.unitquat_to_rotmat(uls.poses[:, 3:]).to(f)
+            uls_valid = torch.tensor([status == STATUS_OK])
         x = dict(self._static)
         x.update(
             n_center=torch.from_numpy(c).to(f)[None],
@@ -377,25 +358,3 @@ class Localizer:
             "imu_mask": torch.from_numpy(mask)[None],
             "step_dt": torch.tensor([dt], dtype=f),
         }
-
-
-# ------------------------------------------------------------------------ one-frame ULS
-class _FrameULS:
-    """`solve_poses` on one frame: `FrameSolver.solve_uls` with the options of ``uls`` (the
-    keyword arguments of `solve_poses`), its linear start and mirror test included."""
-
-    def __init__(self, anchors_w, tags_b, planar: bool, height, uls: dict):
-        kw = dict(uls)
-        kw.pop("dtype", None)  # of the batched solver's outputs only
-        if kw.pop("init", None) is not None:
-            raise ValueError("the Localizer's ULS starts from its linear initialisation")
-        kw.setdefault("residual", "squared")
-        kw.setdefault("robust", None)
-        kw.setdefault("robust_scale", 0.1)
-        kw.setdefault("max_dop", 100.0)
-        self.solver = FrameSolver(anchors_w, tags_b, planar=planar, height=height, **kw)
-        self.mirrored = self.solver.mirrored
-
-    def solve(self, ranges: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, bool]:
-        pose, status, _, _ = self.solver.solve_uls(ranges, mask)
-        return pose, status == STATUS_OK

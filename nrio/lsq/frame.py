@@ -19,16 +19,59 @@ from __future__ import annotations
 import numpy as np
 
 from nrio.lsq.core import MIRROR_THRESHOLD, MIRROR_TOL, kernels, operand, resolve_backend
-from nrio.lsq.uls import check_min_anchors, check_options, check_side, rotation_observable
+
+TAG_LINE_TOL = 0.03  # m: tags all closer than this to one line (planar: point) fix no rotation
+RESIDUALS = ("squared", "range")
+ROBUST = (None, "huber", "cauchy")
+
+
+def check_options(residual: str, robust: str | None, planar: bool, height: float | None) -> None:
+    """Raise ValueError, naming the option, for an unknown residual or robust loss."""
+    if residual not in RESIDUALS:
+        raise ValueError(f"unknown residual {residual!r}; choose one of {RESIDUALS}")
+    if robust not in ROBUST:
+        raise ValueError(f"unknown robust loss {robust!r}; choose one of {ROBUST}")
+    if planar and height is None:
+        raise ValueError("planar solving needs the body height")
+
+
+def check_min_anchors(min_anchors) -> None:
+    """Raise ValueError, naming the option, unless ``min_anchors`` is an integer >= 0."""
+    if isinstance(min_anchors, bool) or not isinstance(min_anchors, int) or min_anchors < 0:
+        raise ValueError(f"min_anchors must be an integer >= 0, not {min_anchors!r}")
+
+
+def check_side(side) -> None:
+    """Raise ValueError, naming the option, unless ``side`` is None, -1 or +1."""
+    if side not in (None, -1, 1, -1.0, 1.0):
+        raise ValueError(f"side must be null, -1 or +1, not {side!r}")
+
+
+def rotation_observable(tags_b, planar: bool, tol: float | None = None) -> bool:
+    """Whether ranges from the tags ``tags_b`` [M, 3] (lever arms in B) can fix the rotation.
+
+    6-DoF: the tags must not all lie within ``tol`` of one line (one or two tags never fix it);
+    planar (yaw only): their horizontal positions must not all lie within ``tol`` of one point.
+    """
+    tol = TAG_LINE_TOL if tol is None else tol
+    t = np.asarray(tags_b, dtype=np.float64).reshape(-1, 3)
+    if planar:
+        xy = t[:, :2] - t[:, :2].mean(0)
+        return bool(len(t) >= 2 and np.linalg.norm(xy, axis=1).max() >= tol)
+    if len(t) < 3:
+        return False
+    c = t - t.mean(0)
+    axis = np.linalg.svd(c, full_matrices=False)[2][0]
+    off_line = c - np.outer(c @ axis, axis)
+    return bool(np.linalg.norm(off_line, axis=1).max() >= tol)
 
 
 class FrameSolver:
-    """Levenberg-Marquardt on one frame, with `nrio.lsq.uls.solve_poses`' options and flags.
+    """Levenberg-Marquardt on one frame: a problem (anchors, tags, options) set up once.
 
-    ``backend``: "auto", "numba" or "numpy" (module docstring); ``self.backend`` is the one in
-    use. ``rotation`` as in `solve_poses`: False (or None with tags that cannot fix the
-    rotation) solves the position alone at the initial pose's rotation. ``side``,
-    ``mirror_threshold`` and ``mirror_tol``: the mirror test of `solve_uls` (coplanar anchors).
+    The options and their defaults are `nrio.lsq.uls.solve_poses`' (documented there), which
+    runs this solver's problem over a sequence. ``backend``: "auto", "numba" or "numpy"
+    (module docstring); ``self.backend`` is the one in use.
     """
 
     def __init__(
@@ -36,12 +79,12 @@ class FrameSolver:
         anchors_w: np.ndarray,
         tags_b: np.ndarray,
         *,
-        planar: bool,
-        height: float | None,
-        residual: str,
-        robust: str | None,
-        robust_scale: float,
-        max_dop: float,
+        planar: bool = False,
+        height: float | None = None,
+        residual: str = "squared",
+        robust: str | None = None,
+        robust_scale: float = 0.1,
+        max_dop: float = 100.0,
         max_residual: float = 1.0,
         min_anchors: int = 0,
         max_iters: int = 30,
@@ -58,8 +101,8 @@ class FrameSolver:
         check_side(side)
         self.rotation = rotation_observable(tags_b, planar) if rotation is None else rotation
         self.backend = resolve_backend(backend)
-        self._k = kernels(self.backend)
-        self.setup = self._k.make_setup(
+        self.kernels = kernels(self.backend)
+        self.setup = self.kernels.make_setup(
             anchors_w,
             tags_b,
             planar=planar,
@@ -95,7 +138,7 @@ class FrameSolver:
         valid ranges, dop); too few ranges: ``init``, STATUS_TOO_FEW, n, inf."""
         d, wm = self._frame(ranges, mask)
         pose = np.empty(7)
-        status, _, dop, _ = self._k.refine(self.setup, d, wm, operand(init), pose)
+        status, _, dop, _ = self.kernels.refine(self.setup, d, wm, operand(init), pose)
         return pose, int(status), int(wm.sum()), float(dop)
 
     def solve_uls(self, ranges: np.ndarray, mask: np.ndarray, init: np.ndarray | None = None):
@@ -104,29 +147,29 @@ class FrameSolver:
         d, wm = self._frame(ranges, mask)
         pose = np.empty(7)
         start = np.full(7, np.nan) if init is None else operand(init)
-        status, _, dop, _ = self._k.solve_frame(self.setup, d, wm, start, pose)
+        status, _, dop, _ = self.kernels.solve_frame(self.setup, d, wm, start, pose)
         return pose, int(status), int(wm.sum()), float(dop)
 
     # the quantities the solver reads, at a given pose or state
     def to_state(self, pose: np.ndarray):
         """The state (x [3], R [3,3]) of a pose [7] (planar: x = x, y, yaw; R unused)."""
         x, R = np.empty(3), np.empty((3, 3))
-        self._k.pose_to_state(self.setup, operand(pose), x, R)
+        self.kernels.pose_to_state(self.setup, operand(pose), x, R)
         return x, R
 
     def cost(self, pose: np.ndarray, ranges: np.ndarray, mask: np.ndarray) -> float:
         """The objective, the sum over the valid ranges of rho(r), at ``pose``."""
         return float(
-            self._k.frame_cost(self.setup, *self._frame(ranges, mask), *self.to_state(pose))
+            self.kernels.frame_cost(self.setup, *self._frame(ranges, mask), *self.to_state(pose))
         )
 
     def range_ssr(self, pose: np.ndarray, ranges: np.ndarray, mask: np.ndarray) -> float:
         """Sum over the valid ranges of the squared range residual ||q - a|| - d (m^2)."""
         return float(
-            self._k.range_ssr(self.setup, *self._frame(ranges, mask), *self.to_state(pose))
+            self.kernels.range_ssr(self.setup, *self._frame(ranges, mask), *self.to_state(pose))
         )
 
     def dop(self, st, wm: np.ndarray) -> float:
         """sqrt(tr((J^T W J)^-1)) over the position of the range residual at the state ``st``,
         W the weights ``wm`` [M*A] (inf if singular)."""
-        return float(self._k.dop(self.setup, operand(wm), *(operand(a) for a in st)))
+        return float(self.kernels.dop(self.setup, operand(wm), *(operand(a) for a in st)))

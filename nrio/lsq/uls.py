@@ -30,10 +30,9 @@ from nrio.lsq.core import (
     STATUS_INCONSISTENT,
     STATUS_OK,
     STATUS_TOO_FEW,
-    kernels,
     operand,
-    resolve_backend,
 )
+from nrio.lsq.frame import FrameSolver
 
 STATUS_NAMES = {
     STATUS_OK: "ok",
@@ -42,9 +41,6 @@ STATUS_NAMES = {
     STATUS_INCONSISTENT: "inconsistent",
     STATUS_AMBIGUOUS: "mirror_ambiguous",
 }
-TAG_LINE_TOL = 0.03  # m: tags all closer than this to one line (planar: point) fix no rotation
-RESIDUALS = ("squared", "range")
-ROBUST = (None, "huber", "cauchy")
 
 
 @dataclass
@@ -75,47 +71,6 @@ class LSResult:
     @property
     def valid(self) -> Tensor:
         return self.status == STATUS_OK
-
-
-def check_options(residual: str, robust: str | None, planar: bool, height: float | None) -> None:
-    """Raise ValueError, naming the option, for an unknown residual or robust loss."""
-    if residual not in RESIDUALS:
-        raise ValueError(f"unknown residual {residual!r}; choose one of {RESIDUALS}")
-    if robust not in ROBUST:
-        raise ValueError(f"unknown robust loss {robust!r}; choose one of {ROBUST}")
-    if planar and height is None:
-        raise ValueError("planar solving needs the body height")
-
-
-def check_min_anchors(min_anchors) -> None:
-    """Raise ValueError, naming the option, unless ``min_anchors`` is an integer >= 0."""
-    if isinstance(min_anchors, bool) or not isinstance(min_anchors, int) or min_anchors < 0:
-        raise ValueError(f"min_anchors must be an integer >= 0, not {min_anchors!r}")
-
-
-def check_side(side) -> None:
-    """Raise ValueError, naming the option, unless ``side`` is None, -1 or +1."""
-    if side not in (None, -1, 1, -1.0, 1.0):
-        raise ValueError(f"side must be null, -1 or +1, not {side!r}")
-
-
-def rotation_observable(tags_b, planar: bool, tol: float | None = None) -> bool:
-    """Whether ranges from the tags ``tags_b`` [M, 3] (lever arms in B) can fix the rotation.
-
-    6-DoF: the tags must not all lie within ``tol`` of one line (one or two tags never fix it);
-    planar (yaw only): their horizontal positions must not all lie within ``tol`` of one point.
-    """
-    tol = TAG_LINE_TOL if tol is None else tol
-    t = np.asarray(tags_b, dtype=np.float64).reshape(-1, 3)
-    if planar:
-        xy = t[:, :2] - t[:, :2].mean(0)
-        return bool(len(t) >= 2 and np.linalg.norm(xy, axis=1).max() >= tol)
-    if len(t) < 3:
-        return False
-    c = t - t.mean(0)
-    axis = np.linalg.svd(c, full_matrices=False)[2][0]
-    off_line = c - np.outer(c @ axis, axis)
-    return bool(np.linalg.norm(off_line, axis=1).max() >= tol)
 
 
 def _numpy(x, dtype=np.float64) -> np.ndarray:
@@ -182,30 +137,24 @@ def solve_poses(
         mirror_tol: mirror solutions whose tags lie closer than this (m) are one solution.
         dtype: of the returned poses, cost and dop (the solve runs in float64).
     """
-    check_options(residual, robust, planar, height)
-    check_min_anchors(min_anchors)
-    check_side(side)
-    ranges, tags = _numpy(ranges), _numpy(tags_b)
+    ranges = _numpy(ranges)
     mask = _numpy(mask, bool) & np.isfinite(ranges) & (ranges > 0)
     T, d = len(ranges), np.where(mask, ranges, 0.0)
-    if rotation is None:
-        rotation = rotation_observable(tags, planar)
-    k = kernels(resolve_backend())
-    setup = k.make_setup(
+    solver = FrameSolver(
         _numpy(anchors_w),
-        tags,
+        _numpy(tags_b),
         planar=planar,
         height=height,
-        rotation=rotation,
         residual=residual,
         robust=robust,
         robust_scale=robust_scale,
-        max_iters=max_iters,
-        tol=tol,
-        step_tol=step_tol,
         max_dop=max_dop,
         max_residual=max_residual,
         min_anchors=min_anchors,
+        max_iters=max_iters,
+        tol=tol,
+        step_tol=step_tol,
+        rotation=rotation,
         side=side,
         mirror_threshold=mirror_threshold,
         mirror_tol=mirror_tol,
@@ -214,7 +163,9 @@ def solve_poses(
     poses, cost, dop = np.empty((T, 7)), np.empty(T), np.empty(T)
     status, iters = np.empty(T, dtype=np.int8), np.zeros(T, dtype=np.int64)
     mask = mask.reshape(T, math.prod(mask.shape[1:]))
-    k.solve_frames(setup, d, mask.astype(np.float64), start, poses, status, cost, dop, iters)
+    solver.kernels.solve_frames(
+        solver.setup, d, mask.astype(np.float64), start, poses, status, cost, dop, iters
+    )
     return LSResult(
         torch.from_numpy(poses).to(dtype),
         torch.from_numpy(status),
@@ -222,7 +173,7 @@ def solve_poses(
         torch.from_numpy(cost).to(dtype),
         torch.from_numpy(dop).to(dtype),
         int(iters.max(initial=0)),
-        bool(rotation),
+        bool(solver.rotation),
     )
 
 

@@ -10,7 +10,8 @@ from torch import Tensor
 from nrio.data.sequence import Sequence
 from nrio.geometry.nominal import nominal_frames
 from nrio.lsq.bias import PairBias
-from nrio.lsq.uls import rotation_observable, solve_sequence
+from nrio.lsq.frame import rotation_observable
+from nrio.lsq.uls import solve_sequence
 
 STEP_KEYS = (
     "n_center",

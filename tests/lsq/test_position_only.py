@@ -8,8 +8,8 @@ from nrio.baselines.knn import ULSKnn
 from nrio.baselines.uls import ULS, ULSCalib
 from nrio.data.synthetic import make_sequence
 from nrio.evaluation.runner import evaluate_method
-from nrio.lsq.frame import FrameSolver
-from nrio.lsq.uls import rotation_observable, solve_sequence
+from nrio.lsq.frame import FrameSolver, rotation_observable
+from nrio.lsq.uls import solve_sequence
 
 ONE_TAG = np.zeros((1, 3))
 

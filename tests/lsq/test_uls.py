@@ -306,7 +306,7 @@ def test_newton_terms_complete_the_hessian_of_the_squared_cost(planar, backend):
             start[3:] = (Rotation.from_quat(gt[k, 3:]) * turn).as_quat()
         Cs = []
         for solver in solvers:
-            S, kern = solver.setup, solver._k
+            S, kern = solver.setup, solver.kernels
             d = np.where(seq.mask[k], seq.ranges[k], 0.0)
             wm = seq.mask[k].reshape(-1).astype(float)
             x, R = solver.to_state(start)

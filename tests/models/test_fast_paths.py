@@ -16,9 +16,8 @@ from nrio.graphs.builder import (
     build_graphs_auto,
     build_padded_graphs,
 )
-from nrio.localizer import _FrameULS
 from nrio.lsq.frame import FrameSolver
-from nrio.lsq.uls import solve_poses, solve_sequence
+from nrio.lsq.uls import STATUS_OK, solve_poses, solve_sequence
 from nrio.models.uwb_gat import UWBGraphNet
 
 
@@ -205,9 +204,10 @@ def test_frame_uls_equals_solve_poses(planar, uls):
         height=seq.meta.height,
         **uls,
     )
-    frame = _FrameULS(seq.anchors_w, seq.tags_b, planar, seq.meta.height, uls)
+    frame = FrameSolver(seq.anchors_w, seq.tags_b, planar=planar, height=seq.meta.height, **uls)
     for k in range(len(seq.t)):
-        pose, ok = frame.solve(np.where(seq.mask[k], seq.ranges[k], 0.0), seq.mask[k])
+        pose, status, _, _ = frame.solve_uls(np.where(seq.mask[k], seq.ranges[k], 0.0), seq.mask[k])
+        ok = status == STATUS_OK
         assert ok == bool(res.valid[k])
         if ok:
             ref = res.poses[k].numpy()
@@ -223,10 +223,11 @@ def test_frame_uls_resolves_mirror_images_as_solve_poses(side, height):
     seq = make_sequence(T=40, anchors=anchors, height=height, noise=0.02, seed=4)
     uls = {"residual": "squared", "side": side}
     res = solve_sequence(seq, **uls)
-    frame = _FrameULS(seq.anchors_w, seq.tags_b, False, None, uls)
+    frame = FrameSolver(seq.anchors_w, seq.tags_b, **uls)
     assert frame.mirrored
     for k in range(len(seq.t)):
-        pose, ok = frame.solve(np.where(seq.mask[k], seq.ranges[k], 0.0), seq.mask[k])
+        pose, status, _, _ = frame.solve_uls(np.where(seq.mask[k], seq.ranges[k], 0.0), seq.mask[k])
+        ok = status == STATUS_OK
         assert ok == bool(res.valid[k]), k
         if ok:
             np.testing.assert_allclose(pose[:3], res.poses[k, :3].numpy(), atol=1e-5)
