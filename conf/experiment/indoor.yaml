@@ -12,7 +12,7 @@ trainer:
   max_epochs: 10
 module:
   # Start windows with heading errors so that the model learns to fix them (why 30 degrees:
-  # docs/results/log/training-setup.md; measured with bench/recovery.py).
+  # docs/results/log/heading.md; measured with bench/recovery.py).
   init_yaw_sigma_deg: 30.0
 model:
   length_scale: 3.0          # metres: the anchors span ~7 m x 6 m

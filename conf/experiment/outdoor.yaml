@@ -24,7 +24,8 @@ module:
   init_tilt_sigma_deg: 2.0
   init_uls_prob: 0.3
 # The design every variant shares (recipe=full; recipe=paper resets it). Why: the outdoor
-# entries of docs/results/log/ (decisions-2026-12-14a.md to decisions-2026-12-18a.md).
+# entries of docs/results/log/ (heading.md, calibration.md, gain.md, height.md, inputs.md,
+# training-setup.md).
 # Ranges and anchors calibrated on train: each anchor's position with the pair biases
 # (docs/training.md, Range calibration).
 range_bias: installation

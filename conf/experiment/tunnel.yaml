@@ -25,16 +25,15 @@ module:
 augment:
   # Anchors fail for seconds at a time in a tunnel (power, network): half of the training windows
   # lose half of their anchors for 3-6 s, half of those down to one or two for 1-3 s (why:
-  # docs/results/log/decisions-2026-12-13c.md).
+  # docs/results/log/outages.md).
   anchor_outage: {p: 0.5, steps: [30, 60], fraction: 0.5, p_few: 0.5, few_steps: [10, 30]}
 prior_uls:
   # ULS frames whose RMS range residual exceeds 0.3 m are invalid for the models (no ULS input
-  # to ULSG / IR-ULSG there, no start from them; why: docs/results/log/training-setup.md).
+  # to ULSG / IR-ULSG there, no start from them; why: docs/results/log/inputs.md).
   # The ULS baseline keeps conf/method/uls.yaml.
   max_residual: 0.3
 # The design every variant shares (recipe=full; recipe=paper resets it). Why: the tunnel
-# entries of docs/results/log/ (decisions-2026-12-14b.md, decisions-2026-12-18a.md,
-# decisions-2026-12-21.md).
+# entries of docs/results/log/ (heading.md, inputs.md, training-setup.md).
 model:
   length_scale: 10.0         # metres: the anchors in range span ~40 m around the drone
   prior_residual: true       # per-measurement residual + direction at the prior (measurement.py)
