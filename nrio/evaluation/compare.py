@@ -5,7 +5,8 @@ A run directory is one that holds ``metrics.json``, ``config.yaml`` or ``.hydra/
 grouped by scene (the ``experiment`` override, else the ``data`` override, else Hydra's
 ``experiment`` choice) and variant (the model's name plus the run's command-line overrides other
 than ``seed``, ``model``, ``experiment``, ``ckpt_path`` (a resumed run), ``ckpt`` (a
-prediction's checkpoint), ``hydra...`` and those that all runs share); each group's figures are
+prediction's checkpoint), ``threads`` and ``hydra...`` (how a run was computed) and those that
+all runs share); each group's figures are
 the mean and sample standard deviation over its runs (seeds). The baselines evaluated in every
 run (``uls``, ``uls_calib``, ...) are rows too: runs that give them identical figures (same
 data, deterministic method) count once.
@@ -39,7 +40,8 @@ from nrio.evaluation.conditions import CONDITIONS, FLIGHT_GROUPS, read_errors_cs
 from nrio.evaluation.tum import read_tum
 
 RUN_MARKERS = ("metrics.json", "config.yaml", ".hydra/config.yaml")
-GROUPING_EXCLUDED = {"seed", "model", "experiment", "ckpt_path", "ckpt"}  # resumed / predicted
+# ckpt_path: a resumed run; ckpt: a prediction; threads: how the run was computed, not what
+GROUPING_EXCLUDED = {"seed", "model", "experiment", "ckpt_path", "ckpt", "threads"}
 BASELINE_ORDER = ("uls", "uls_calib", "uls_knn", "ekf_cv", "eskf")
 LOW_VALID = "estimated < 50 % of frames"  # the status of a row with a low_valid split
 METRIC_TITLES = {

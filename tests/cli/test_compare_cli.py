@@ -111,6 +111,8 @@ def test_a_resumed_run_stays_in_its_variant(multirun):
     resumed = [*overrides, "ckpt_path=/somewhere/last.ckpt"]
     (run_dir / ".hydra" / "overrides.yaml").write_text(yaml.safe_dump(resumed))
     assert read_run(run_dir).variant == "ug"
+    (run_dir / ".hydra" / "overrides.yaml").write_text(yaml.safe_dump([*overrides, "threads=1"]))
+    assert read_run(run_dir).variant == "ug"  # how many threads computed it: the same variant
     (run_dir / ".hydra" / "overrides.yaml").write_text(yaml.safe_dump([*overrides, "lr=1"]))
     assert read_run(run_dir).variant != "ug"  # other overrides still make a variant
 
