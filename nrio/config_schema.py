@@ -96,7 +96,7 @@ CHECKS: dict[str, dict[str, tuple]] = {
         "start_pos_sigma": _POSITIVE,
         "velocity_gain": ("in (0, 1)", lambda v: 0 < v < 1),
         "bias_gain": ("in (0, 1)", lambda v: 0 < v < 1),
-        "graph_layout": _one_of("auto", "dense", "sparse", "padded"),
+        "graph_layout": _one_of("dense", "sparse", "padded"),
         "rotation_correction": _one_of("graph", "none", "ranging"),
         "correction_gain": _one_of("full", "learned"),
         "frame": _one_of("nominal", "world"),

@@ -17,7 +17,7 @@ gn_huber: 0.3
 gn_prior_sigma: 0.3
 length_scale: 1.0      # metres per network length unit (set per scene by the experiment)
 residual_scale: 0.1    # metres per unit of the residual-like inputs
-graph_layout: auto     # dense | sparse | auto | padded: how step graphs reach the GAT (speed only; measurement.py)
+graph_layout: dense    # dense | padded | sparse: how step graphs reach the GAT (speed only; measurement.py)
 # true: the start's height is fused with the train flights' heights (mean, std; fitted by
 # nrio-train, carried in the checkpoint; filter.py); a ULS height far out is metres off
 start_height_prior: false

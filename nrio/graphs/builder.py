@@ -48,10 +48,7 @@ def build_graphs(
 
     Returns:
         HeteroData with ``x`` per node type, the four edge types, and ``anchor.batch``,
-        ``tag.batch`` (item index of each node), ``num_items`` and ``single_source``: True,
-        the structure `UWBGraphNet`'s fused path relies on (the sources of anchor -> tag and
-        tag -> body are their source nodes in order; tag -> anchor and body -> tag have one
-        edge per target node, in the targets' order).
+        ``tag.batch`` (item index of each node) and ``num_items``.
     """
     anchor_x = _anchor_features(anchors_n, ranges, anchor_extra)
     return _hetero(anchor_x, mask, tags_b, tag_valid, body_x)
@@ -91,7 +88,6 @@ def _hetero(
     data[TAG_TO_BODY].edge_index = t2b
     data[BODY_TO_TAG].edge_index = t2b.flip(0)
     data.num_items = B
-    data.single_source = True
     return data
 
 
@@ -106,8 +102,8 @@ class DenseGraphs:
     `to_hetero` gives the sparse `HeteroData` for the PyG modules.
 
     Attributes:
-        anchor_x: [B, M, A', F] anchor node features (A' <= A: the anchors no tag of the batch
-            measured are dropped).
+        anchor_x: [B, M, A', F] anchor node features (A' <= A: per item, the anchors some tag
+            measured come first, in their order, and the axis keeps the most any item has).
         measured: [B, M, A'] bool.
         tag_x: [B, M, 3] tag lever arms in B.
         tag_valid: [B, M] bool.
@@ -132,20 +128,22 @@ def build_dense_graphs(
     tag_valid: Tensor,
     body_x: Tensor,
     anchor_extra: Tensor | None = None,
-    min_fill: float = 0.0,
-) -> DenseGraphs | HeteroData:
-    """`build_graphs` (same arguments) as `DenseGraphs`; as `build_graphs`' `HeteroData` instead
-    where fewer than ``min_fill`` of the padded slots hold a measurement (a batch of windows
-    spread along a long tunnel: most slots would be padding, the sparse layout is faster)."""
+) -> DenseGraphs:
+    """`build_graphs` (same arguments) as `DenseGraphs`, each item's anchor axis cut to the
+    anchors its tags measured: a batch of windows spread along a long tunnel measures 10 of its
+    36 anchors per item, and the padding would otherwise be most of the work."""
     measured = mask & tag_valid[:, :, None]
-    seen = measured.any(1).any(0)  # [A]
-    n_seen = int(seen.sum())
-    if min_fill > 0 and int(measured.sum()) < min_fill * measured.shape[0] * mask.shape[1] * n_seen:
-        return build_graphs(anchors_n, ranges, mask, tags_b, tag_valid, body_x, anchor_extra)
-    if n_seen < len(seen):
-        cols = seen.nonzero()[:, 0]
-        anchors_n, ranges, measured = anchors_n[:, cols], ranges[..., cols], measured[..., cols]
-        anchor_extra = None if anchor_extra is None else anchor_extra[:, :, cols]
+    seen = measured.any(1)  # [B, A]
+    B, M, A = measured.shape
+    width = int(seen.sum(1).max()) if B else 0
+    if width < A:
+        order = torch.argsort((~seen).to(torch.uint8), dim=1, stable=True)[:, :width]  # [B, A']
+        anchors_n = anchors_n.gather(1, order[..., None].expand(-1, -1, 3))
+        idx = order[:, None].expand(-1, M, -1)
+        ranges, measured = ranges.gather(2, idx), measured.gather(2, idx)
+        if anchor_extra is not None:
+            idx = idx[..., None].expand(-1, -1, -1, anchor_extra.shape[-1])
+            anchor_extra = anchor_extra.gather(2, idx)
     return build_padded_graphs(anchors_n, ranges, measured, tags_b, tag_valid, body_x, anchor_extra)
 
 
@@ -169,15 +167,6 @@ def build_padded_graphs(
         tag_valid,
         body_x,
     )
-
-
-def build_graphs_auto(*args, **kw) -> DenseGraphs | HeteroData:
-    """`build_dense_graphs` where at least half of the padded slots are measured, else
-    `build_graphs` (the ``auto`` layout)."""
-    return build_dense_graphs(*args, **kw, min_fill=AUTO_MIN_FILL)
-
-
-AUTO_MIN_FILL = 0.5  # measured share of the padded (item, tag, anchor) slots for dense graphs
 
 
 def anchors_per_item(graph: HeteroData) -> Tensor:

@@ -19,15 +19,9 @@ from torch import Tensor, nn
 
 from nrio.geometry.nominal import points_w_to_n, rotations_w_to_n
 from nrio.geometry.rotations import rotmat_to_6d
-from nrio.graphs.builder import (
-    build_dense_graphs,
-    build_graphs,
-    build_graphs_auto,
-    build_padded_graphs,
-)
+from nrio.graphs.builder import build_dense_graphs, build_graphs, build_padded_graphs
 
 GRAPH_BUILDERS = {
-    "auto": build_graphs_auto,
     "dense": build_dense_graphs,
     "padded": build_padded_graphs,
     "sparse": build_graphs,
@@ -71,10 +65,11 @@ class GraphMeasurement(nn.Module):
         ULS minus prior, the Gauss-Newton step), which would otherwise reach the network as
         ~0.01 next to inputs of ~1.
     graph_layout: how a step's graphs reach the network: ``dense`` (padded tensors, masked
-        softmaxes), ``sparse`` (`torch_geometric` `HeteroData`), ``auto`` (dense where at
-        least half of the padded slots are measured, else sparse) or ``padded`` (dense with
-        every anchor slot kept: shapes that never depend on the data, for `torch.compile`).
-        The same graphs and outputs to float rounding; they differ in speed only.
+        softmaxes, each item's anchors cut to those it measured: the fast path), ``padded``
+        (dense with every anchor slot kept: shapes that never depend on the data, for
+        `torch.compile`) or ``sparse`` (`torch_geometric` `HeteroData` through the PyG
+        modules: the reference). The same graphs and outputs to float rounding; they differ in
+        speed only.
     """
 
     def __init__(
@@ -91,7 +86,7 @@ class GraphMeasurement(nn.Module):
         gn_prior_sigma: float = 0.3,
         length_scale: float = 1.0,
         residual_scale: float = 0.1,
-        graph_layout: str = "auto",
+        graph_layout: str = "dense",
     ):
         super().__init__()
         if not (gn_range_sigma > 0 and gn_huber > 0 and gn_prior_sigma > 0):

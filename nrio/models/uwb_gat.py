@@ -8,7 +8,7 @@ from torch import Tensor, nn
 from torch_geometric.data import HeteroData
 from torch_geometric.nn import GATConv, HeteroConv
 
-from nrio.graphs.builder import ANCHOR_TO_TAG, EDGE_TYPES, TAG_TO_BODY, DenseGraphs
+from nrio.graphs.builder import EDGE_TYPES, DenseGraphs
 
 NODE_TYPES = ("anchor", "tag", "body")
 
@@ -37,18 +37,18 @@ class UWBGraphNet(nn.Module):
         heads: attention heads per GATConv (concatenated to ``hidden``).
         dropout: attention dropout.
         aggr: how HeteroConv merges the messages of different edge types into one node type.
-        fast: compute the layers with the fused path (`_forward_fast`) on graphs of
-            `nrio.graphs.builder.build_graphs`; False always runs the PyG modules. Both use the
+        fast: compute the layers with the fused path (`_forward_dense`) on `DenseGraphs`;
+            False always runs the PyG modules, as do sparse graphs (`HeteroData`). Both use the
             same parameters and agree to float rounding (tests/models/test_fast_paths.py).
         out_dim: the head's outputs: 6 (the correction), or more for a variant that reads extra
             ones after them (`RangingOdometry`'s learned gain: 3 log-variances).
 
-    The fused path: in a graph of `build_graphs` every anchor node has one tag and every tag one
-    body, so the tag -> anchor and body -> tag attentions are softmaxes over a single edge
-    (exactly 1): those messages are the source's projection gathered. The two real attentions
-    (anchor -> tag, tag -> body) are segment softmaxes over index_add / scatter_reduce. The
-    attention vectors are folded into the projection weights and all projections of one node
-    type are one matmul per layer (the fused weights are cached while gradients are off).
+    The fused path: every anchor node has one tag and every tag one body, so the tag -> anchor
+    and body -> tag attentions are softmaxes over a single edge (exactly 1): those messages are
+    the source's projection. The two real attentions (anchor -> tag, tag -> body) are masked
+    softmaxes over a tag's anchors and an item's tags. The attention vectors are folded into
+    the projection weights and all projections of one node type are one matmul per layer (the
+    fused weights are cached while gradients are off).
     """
 
     def __init__(
@@ -105,11 +105,9 @@ class UWBGraphNet(nn.Module):
         """Returns [B, out_dim]: translation (3) and rotation-vector (3) corrections in N,
         then any extra outputs."""
         if isinstance(graph, DenseGraphs):
-            if self._fast_ok(graph):
+            if self._fast_ok():
                 return self._forward_dense(graph)
             graph = graph.to_hetero()
-        if self._fast_ok(graph):
-            return self._forward_fast(graph)
         return self._forward_pyg(graph)
 
     def _forward_pyg(self, graph: HeteroData) -> Tensor:
@@ -121,16 +119,16 @@ class UWBGraphNet(nn.Module):
         return self.head(torch.cat([x["body"], graph["body"].x], dim=-1))
 
     # ---------------------------------------------------------------------- fused path
-    def _fast_ok(self, graph: HeteroData | DenseGraphs) -> bool:
+    def _fast_ok(self) -> bool:
         return (
             self.fast
             and self.aggr == "sum"
             and not (self.training and self.dropout > 0)  # PyG's dropout draws per edge
-            and (isinstance(graph, DenseGraphs) or bool(getattr(graph, "single_source", False)))
         )
 
     def _plans(self) -> list[dict]:
-        """Per layer, per node type: the fused projection weights (rows: see `_fuse`)."""
+        """Per layer, the fused projection weights of `_fuse` (cached while gradients are off,
+        until a parameter changes)."""
         if torch.is_grad_enabled():
             self._plan_cache = None
             return [self._fuse(conv) for conv in self.convs]
@@ -142,78 +140,45 @@ class UWBGraphNet(nn.Module):
         return self._plan_cache[1]
 
     def _fuse(self, conv: HeteroConv) -> dict:
-        H = self.heads
+        """One layer's projections per node type as one ``x @ W + bias`` each, the attention
+        vectors folded into the weights and the single-edge messages' biases into the bias:
+        the tag's carries tag -> anchor's, the body's the two biases every tag's update adds
+        (anchor -> tag's, whose softmax may be empty, and body -> tag's)."""
+        H, hid = self.heads, self.hidden
         a2t, t2a, t2b, b2t = (conv.convs[et] for et in EDGE_TYPES)
 
         def fold(lin: nn.Module, att: Tensor) -> Tensor:  # [H, in]: att_h . (W x)_h
             W = lin.weight
             return (att.reshape(H, -1, 1) * W.reshape(H, -1, W.shape[-1])).sum(1)
 
+        # anchor: [a2t source projection | a2t source attention]
+        anchor = torch.cat([a2t.lin_src.weight, fold(a2t.lin_src, a2t.att_src)])
+        # tag: [t2a source | t2b source | t2b source attention | a2t target attention]
+        tag = torch.cat(
+            [
+                t2a.lin_src.weight,
+                t2b.lin_src.weight,
+                fold(t2b.lin_src, t2b.att_src),
+                fold(a2t.lin_dst, a2t.att_dst),
+            ]
+        )
+        # body: [b2t source | t2b target attention]
+        body = torch.cat([b2t.lin_src.weight, fold(t2b.lin_dst, t2b.att_dst)])
         return {
-            "convs": (a2t, t2a, t2b, b2t),
-            # anchor: [a2t source projection | a2t source attention]
-            "anchor": torch.cat([a2t.lin_src.weight, fold(a2t.lin_src, a2t.att_src)]),
-            # tag: [t2a source | t2b source | t2b source attention | a2t target attention]
-            "tag": torch.cat(
-                [
-                    t2a.lin_src.weight,
-                    t2b.lin_src.weight,
-                    fold(t2b.lin_src, t2b.att_src),
-                    fold(a2t.lin_dst, a2t.att_dst),
-                ]
-            ),
-            # body: [b2t source | t2b target attention]
-            "body": torch.cat([b2t.lin_src.weight, fold(t2b.lin_dst, t2b.att_dst)]),
+            "convs": (a2t, t2b),
+            "anchor_t": anchor.t(),
+            "tag_t": tag.t(),
+            "body_t": body.t(),
+            "tag_bias": F.pad(t2a.bias, (0, tag.shape[0] - hid)),
+            "body_bias": F.pad(a2t.bias + b2t.bias, (0, body.shape[0] - hid)),
         }
 
-    def _attend(self, conv: GATConv, h: Tensor, a_src: Tensor, a_dst: Tensor, dst: Tensor):
-        """GATConv's message passing for edges e = (e -> dst[e]) (edge e's source is node e):
-        h [E, hidden] source projections, a_src [E, H], a_dst [N, H] -> [N, hidden]."""
-        H, N = self.heads, a_dst.shape[0]
-        e = F.leaky_relu(a_src + a_dst[dst], conv.negative_slope)
-        idx = dst[:, None].expand(-1, H)
-        e_max = e.new_zeros(N, H).scatter_reduce(0, idx, e.detach(), "amax", include_self=False)
-        p = (e - e_max[dst]).exp()
-        alpha = p / (p.new_zeros(N, H).index_add(0, dst, p) + 1e-16)[dst]
-        msg = alpha[..., None] * h.view(len(h), H, h.shape[-1] // H)
-        return msg.new_zeros(N, H, msg.shape[-1]).index_add(0, dst, msg).view(N, -1) + conv.bias
-
-    def _forward_fast(self, graph: HeteroData) -> Tensor:
-        hid, H = self.hidden, self.heads
-        x = {t: _run_mlp(self.encoders[t], graph[t].x) for t in NODE_TYPES}
-        tag_of_anchor = graph[ANCHOR_TO_TAG].edge_index[1]  # sources: the anchor nodes in order
-        body_of_tag = graph[TAG_TO_BODY].edge_index[1]  # sources: the tag nodes in order
-        plans = self._plans()
-        for i, (norms, plan) in enumerate(zip(self.norms, plans, strict=True)):
-            a2t, t2a, t2b, b2t = plan["convs"]
-            pt = F.linear(x["tag"], plan["tag"])
-            pb = F.linear(x["body"], plan["body"])
-            out = {
-                "body": self._attend(
-                    t2b,
-                    pt[:, hid : 2 * hid],
-                    pt[:, 2 * hid : 2 * hid + H],
-                    pb[:, hid:],
-                    body_of_tag,
-                )
-            }
-            if i < len(plans) - 1:  # the last layer's anchor and tag updates reach no output
-                pa = F.linear(x["anchor"], plan["anchor"])
-                # one source per target: the softmax is 1, the message the source's projection
-                out["anchor"] = pt[:, :hid][tag_of_anchor] + t2a.bias
-                out["tag"] = self._attend(
-                    a2t, pa[:, :hid], pa[:, hid:], pt[:, 2 * hid + H :], tag_of_anchor
-                ) + (pb[:, :hid][body_of_tag] + b2t.bias)
-            x = {t: _layer_norm(norms[t], x[t] + F.elu(out[t])) if t in out else x[t] for t in x}
-        # Parameters without effect on the output (the single-edge attentions, the last layer's
-        # projections that never reach the body) may get zero or no gradient where PyG's path
-        # gives them ~1e-16 or none: their values never change an output.
-        return _run_mlp(self.head, torch.cat([x["body"], graph["body"].x], dim=-1))
-
     def _forward_dense(self, g: DenseGraphs) -> Tensor:
-        """`_forward_fast` on padded tensors: the segment softmaxes become masked softmaxes
-        over the anchors of a tag and over the tags of an item; node embeddings are kept as
-        2-D matrices (one matmul per node type and layer, the biases folded in)."""
+        """The fused layers on padded tensors: masked softmaxes over the anchors of a tag and
+        over the tags of an item; node embeddings are kept as 2-D matrices (one matmul per node
+        type and layer, the biases folded in). The last layer's anchor and tag updates reach no
+        output and are skipped: the parameters only they read get no gradient here (PyG's
+        path gives them ~1e-16 or none); their values never change an output."""
         hid, H = self.hidden, self.heads
         d = hid // H
         B, M, A = g.measured.shape
@@ -224,9 +189,9 @@ class UWBGraphNet(nn.Module):
         keep_a = g.measured[..., None].to(x_a.dtype)  # [B,M,A,1]
         keep_t = g.tag_valid[..., None].to(x_a.dtype)  # [B,M,1]
         off_a, off_t = (keep_a - 1) * 1e30, (keep_t - 1) * 1e30
-        plans = self._dense_plans()
+        plans = self._plans()
         for i, (norms, plan) in enumerate(zip(self.norms, plans, strict=True)):
-            a2t, _, t2b, _ = plan["convs"]
+            a2t, t2b = plan["convs"]
             pt = torch.addmm(plan["tag_bias"], x_t, plan["tag_t"]).view(B, M, 2 * hid + 2 * H)
             msg_a, v_t, s_t, dst_a = pt.split([hid, hid, H, H], -1)
             msg_b, dst_t = torch.addmm(plan["body_bias"], x_b, plan["body_t"]).split([hid, H], -1)
@@ -249,24 +214,6 @@ class UWBGraphNet(nn.Module):
             x_a = _layer_norm(norms["anchor"], x_a).view(B * M * A, hid)
             x_t = _layer_norm(norms["tag"], x_t + F.elu(out_t).view(B * M, hid))
         return _run_mlp(self.head, torch.cat([x_b, g.body_x], dim=-1))
-
-    def _dense_plans(self) -> list[dict]:
-        """`_plans` transposed for ``x @ W``, with the single-edge messages' biases folded in:
-        the tag's projection carries tag -> anchor's bias, the body's the two biases every
-        tag's update adds (anchor -> tag's, whose softmax may be empty, and body -> tag's)."""
-        plans = self._plans()
-        for plan in plans:
-            if "tag_t" in plan:  # cached with the plan
-                continue
-            a2t, t2a, _, b2t = plan["convs"]
-            plan.update(
-                anchor_t=plan["anchor"].t(),
-                tag_t=plan["tag"].t(),
-                body_t=plan["body"].t(),
-                tag_bias=F.pad(t2a.bias, (0, plan["tag"].shape[0] - self.hidden)),
-                body_bias=F.pad(a2t.bias + b2t.bias, (0, plan["body"].shape[0] - self.hidden)),
-            )
-        return plans
 
 
 def _run_mlp(seq: nn.Sequential, x: Tensor) -> Tensor:

@@ -9,13 +9,7 @@ import torch
 from torch_geometric.data import HeteroData
 
 from nrio.data.synthetic import make_sequence
-from nrio.graphs.builder import (
-    DenseGraphs,
-    build_dense_graphs,
-    build_graphs,
-    build_graphs_auto,
-    build_padded_graphs,
-)
+from nrio.graphs.builder import DenseGraphs, build_dense_graphs, build_graphs, build_padded_graphs
 from nrio.lsq.frame import FrameSolver
 from nrio.lsq.uls import STATUS_OK, solve_poses, solve_sequence
 from nrio.models.uwb_gat import UWBGraphNet
@@ -26,7 +20,7 @@ def _graph(B=6, M=3, A=8, F=14, E=4, seed=0, builder=build_graphs):
     mask = torch.rand(B, M, A, generator=g) < 0.6
     mask[0] = False  # a graph without any anchor node
     mask[2, 1] = False  # a tag without anchors
-    mask[:, :, 5] = False  # an anchor no tag measured (the dense layout drops its column)
+    mask[:, :, 5] = False  # an anchor no tag measured (the dense layout drops its slot)
     tag_valid = torch.ones(B, M, dtype=torch.bool)
     tag_valid[1, 2] = False  # padding
     tag_valid[3] = False  # an item without tags
@@ -48,30 +42,30 @@ def _net(seed=0, **kw):
     return net
 
 
-@pytest.mark.parametrize("hidden,heads,layers", [(64, 4, 4), (32, 1, 2), (48, 3, 3)])
-def test_fused_gat_equals_pyg_forward(hidden, heads, layers):
-    net = _net(hidden=hidden, heads=heads, layers=layers).eval()
+def test_sparse_graphs_run_the_pyg_modules():
+    net = _net().eval()
     g = _graph()
+    assert isinstance(g, HeteroData)
     with torch.no_grad():
-        ref = net._forward_pyg(g)
-        fast = net(g)
-        again = net(g)  # the cached fused weights
-    assert getattr(g, "single_source", False)
-    torch.testing.assert_close(fast, ref, rtol=1e-5, atol=1e-5 * ref.abs().max().item())
-    torch.testing.assert_close(again, fast, rtol=0, atol=0)
+        torch.testing.assert_close(net(g), net._forward_pyg(g), rtol=0, atol=0)
 
 
 @pytest.mark.parametrize("hidden,heads,layers", [(64, 4, 4), (32, 1, 2), (48, 3, 3)])
 def test_dense_gat_equals_pyg_forward(hidden, heads, layers):
     net = _net(hidden=hidden, heads=heads, layers=layers).eval()
     dense = _graph(builder=build_dense_graphs)
-    assert isinstance(dense, DenseGraphs) and dense.anchor_x.shape[2] == 7  # column 5 dropped
+    assert isinstance(dense, DenseGraphs)
+    seen = dense.measured.any(1)  # [B, A']: each item's measured anchors first
+    assert dense.anchor_x.shape[2] == int(seen.sum(1).max()) <= 7  # anchor 5 never measured
+    assert (seen.cummin(1).values == seen).all()
     with torch.no_grad():
+        again = net(dense)  # the cached fused weights
         ref = net._forward_pyg(_graph())
         out = net(dense)
         # the same graphs: converted back, the PyG modules give the sparse layout's result
         torch.testing.assert_close(net._forward_pyg(dense.to_hetero()), ref, rtol=0, atol=0)
     torch.testing.assert_close(out, ref, rtol=1e-5, atol=1e-5 * ref.abs().max().item())
+    torch.testing.assert_close(again, out, rtol=0, atol=0)
 
 
 def test_padded_layout_keeps_every_anchor_and_equals_the_dense_one():
@@ -101,32 +95,31 @@ def test_dense_gat_gradients_equal_pyg():
         assert (a - b).abs().max().item() <= 1e-4 * scale + 1e-9, name
 
 
-def test_auto_layout_is_dense_where_the_slots_are_measured():
-    """``auto``: dense graphs for a full online step, sparse ones for a batch spread over many
-    anchors (most padded slots empty); either way the network's output is the same."""
+def test_dense_layout_cuts_each_item_to_its_own_anchors():
+    """A batch spread over many anchors (each window its own 8 of 40): the dense graphs keep 8
+    anchor slots per item, every one measured, and the network's output is PyG's."""
     net = _net().eval()
     g = torch.Generator().manual_seed(3)
     B, M, A = 4, 3, 40
-    full = torch.ones(1, M, 8, dtype=torch.bool)
-    spread = torch.zeros(B, M, A, dtype=torch.bool)
-    for b in range(B):  # each window sees its own 8 of the 40 anchors
-        spread[b, :, 8 * b : 8 * b + 8] = True
-    for mask, layout in ((full, DenseGraphs), (spread, HeteroData)):
-        n, a = mask.shape[0], mask.shape[2]
-        args = (
-            torch.randn(n, a, 3, generator=g),
-            torch.rand(n, M, a, generator=g) * 5 * mask,
-            mask,
-            torch.randn(n, M, 3, generator=g),
-            torch.ones(n, M, dtype=torch.bool),
-            torch.randn(n, 14, generator=g),
-        )
-        kw = {"anchor_extra": torch.randn(n, M, a, 4, generator=g)}
-        graph = build_graphs_auto(*args, **kw)
-        assert isinstance(graph, layout)
-        with torch.no_grad():
-            ref = net._forward_pyg(build_graphs(*args, **kw))
-            torch.testing.assert_close(net(graph), ref, rtol=1e-5, atol=1e-5)
+    mask = torch.zeros(B, M, A, dtype=torch.bool)
+    for b in range(B):
+        mask[b, :, 8 * b : 8 * b + 8] = True
+    mask[1, 0, 9] = False  # one range missing: its slot stays, masked
+    args = (
+        torch.randn(B, A, 3, generator=g),
+        torch.rand(B, M, A, generator=g) * 5 * mask,
+        mask,
+        torch.randn(B, M, 3, generator=g),
+        torch.ones(B, M, dtype=torch.bool),
+        torch.randn(B, 14, generator=g),
+    )
+    kw = {"anchor_extra": torch.randn(B, M, A, 4, generator=g)}
+    dense = build_dense_graphs(*args, **kw)
+    assert dense.anchor_x.shape[2] == 8 and int(dense.measured.sum()) == int(mask.sum())
+    with torch.no_grad():
+        ref = net._forward_pyg(build_graphs(*args, **kw))
+        torch.testing.assert_close(net._forward_pyg(dense.to_hetero()), ref, rtol=0, atol=0)
+        torch.testing.assert_close(net(dense), ref, rtol=1e-5, atol=1e-5)
 
 
 def test_dense_graphs_fall_back_to_pyg():
@@ -134,7 +127,7 @@ def test_dense_graphs_fall_back_to_pyg():
     modules on their sparse form."""
     net = _net(dropout=0.5).train()
     dense = _graph(builder=build_dense_graphs)
-    assert not net._fast_ok(dense)
+    assert not net._fast_ok()
     torch.manual_seed(0)
     out = net(dense)
     torch.manual_seed(0)
@@ -143,50 +136,38 @@ def test_dense_graphs_fall_back_to_pyg():
 
 def test_fused_gat_on_a_batch_without_anchor_nodes():
     net = _net().train()
-    g0 = build_graphs(
+    args = (
         torch.zeros(2, 8, 3),
         torch.zeros(2, 3, 8),
         torch.zeros(2, 3, 8, dtype=torch.bool),
         torch.randn(2, 3, 3),
         torch.ones(2, 3, dtype=torch.bool),
         torch.randn(2, 14),
-        anchor_extra=torch.zeros(2, 3, 8, 4),
     )
+    kw = {"anchor_extra": torch.zeros(2, 3, 8, 4)}
+    g0 = build_graphs(*args, **kw)
     assert g0["anchor"].x.shape[0] == 0
-    torch.testing.assert_close(net(g0), net._forward_pyg(g0), rtol=1e-5, atol=1e-5)
-
-
-def test_fused_gat_gradients_equal_pyg():
-    net = _net().train()
-    g = _graph(seed=1)
-    params = list(net.parameters())
-    ref = torch.autograd.grad(net._forward_pyg(g).square().sum(), params, allow_unused=True)
-    fast = torch.autograd.grad(net._forward_fast(g).square().sum(), params, allow_unused=True)
-    for (name, _), a, b in zip(net.named_parameters(), ref, fast, strict=True):
-        # parameters without effect on the output: no gradient / ~0 in either path
-        a = torch.zeros(()) if a is None else a
-        b = torch.zeros(()) if b is None else b
-        scale = max(a.abs().max().item(), b.abs().max().item(), 1e-6)
-        assert (a - b).abs().max().item() <= 1e-4 * scale + 1e-9, name
+    dense = build_dense_graphs(*args, **kw)
+    assert dense.anchor_x.shape[2] == 0
+    torch.testing.assert_close(net(dense), net._forward_pyg(g0), rtol=1e-5, atol=1e-5)
 
 
 def test_fused_cache_follows_parameter_updates():
     net = _net().eval()
-    g = _graph()
+    g, dense = _graph(), _graph(builder=build_dense_graphs)
     with torch.no_grad():
-        net(g)
+        net(dense)
         net.convs[0].convs[("anchor", "measures", "tag")].att_src.add_(0.5)
-        torch.testing.assert_close(net(g), net._forward_pyg(g), rtol=1e-5, atol=1e-4)
+        torch.testing.assert_close(net(dense), net._forward_pyg(g), rtol=1e-5, atol=1e-4)
 
 
 def test_fallbacks_to_pyg():
-    g = _graph()
     net = _net(dropout=0.5).train()  # attention dropout: PyG's per-edge draws
-    assert not net._fast_ok(g)
+    assert not net._fast_ok()
     net = _net(aggr="mean")
-    assert not net._fast_ok(g)
+    assert not net._fast_ok()
     net = _net(fast=False)
-    assert not net._fast_ok(g)
+    assert not net._fast_ok()
 
 
 @pytest.mark.parametrize("planar", [True, False])
