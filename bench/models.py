@@ -119,17 +119,15 @@ def time_localizer(
             gt = torch.from_numpy(seq.gt_at_steps()[:1]).to(loc.dtype)
             loc.state = model.initial_state(gt[:, :3], roma.unitquat_to_rotmat(gt[:, 3:]))
         times, uls_times = [], []
-        frame = getattr(loc, "_frame", None)
-        if frame is not None:  # time the one-frame ULS inside the step (0 where not solved)
-            solve = frame.solve
+        solve = loc._uls.solve_uls  # time the one-frame ULS inside the step (0 where not solved)
 
-            def timed_solve(*a, _solve=solve, _acc=uls_times, **k):
-                t0 = time.perf_counter()
-                out = _solve(*a, **k)
-                _acc[-1] += time.perf_counter() - t0
-                return out
+        def timed_solve(*a, _solve=solve, _acc=uls_times, **k):
+            t0 = time.perf_counter()
+            out = _solve(*a, **k)
+            _acc[-1] += time.perf_counter() - t0
+            return out
 
-            frame.solve = timed_solve
+        loc._uls.solve_uls = timed_solve
         for t, r, imu_t, imu in steps:
             uls_times.append(0.0)
             t0 = time.perf_counter()
