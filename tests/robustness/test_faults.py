@@ -119,11 +119,13 @@ def test_atomic_write_replaces_and_keeps_previous(tmp_path):
 
 
 def test_unserialisable_checkpoint_never_touches_the_disk(tmp_path):
-    p = tmp_path / "last.ckpt"
+    folder = tmp_path / "checkpoints"
+    folder.mkdir()
+    p = folder / "last.ckpt"
     p.write_bytes(b"old")
     with pytest.raises(Exception):  # noqa: B017 - whatever pickle raises
         AtomicCheckpointIO().save_checkpoint({"state_dict": {}, "f": lambda: 0}, p)
-    assert p.read_bytes() == b"old" and sorted(x.name for x in tmp_path.iterdir()) == ["last.ckpt"]
+    assert p.read_bytes() == b"old" and sorted(x.name for x in folder.iterdir()) == ["last.ckpt"]
 
 
 # ---------------------------------------------------------------- corrupt checkpoints

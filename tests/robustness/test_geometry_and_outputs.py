@@ -158,13 +158,15 @@ def test_write_json_refuses_non_finite(tmp_path):
 
 def test_write_tum_enospc_keeps_the_previous_file(tmp_path, full_disk):
     seq = make_sequence(T=5)
-    p = write_tum(tmp_path / "x.tum", seq.t, seq.gt)
+    folder = tmp_path / "trajectories"
+    folder.mkdir()
+    p = write_tum(folder / "x.tum", seq.t, seq.gt)
     before = p.read_bytes()
     full_disk(tum)
     with pytest.raises(OSError) as e:
         write_tum(p, seq.t, seq.gt + 1)
     assert e.value.errno == errno.ENOSPC and p.read_bytes() == before
-    assert [x.name for x in tmp_path.iterdir()] == ["x.tum"]
+    assert [x.name for x in folder.iterdir()] == ["x.tum"]
 
 
 def test_read_tum_refuses_non_finite(tmp_path):
