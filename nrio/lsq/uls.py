@@ -23,8 +23,6 @@ import torch
 from torch import Tensor
 
 from nrio.lsq.core import (
-    MIRROR_THRESHOLD,
-    MIRROR_TOL,
     STATUS_AMBIGUOUS,
     STATUS_DEGENERATE,
     STATUS_INCONSISTENT,
@@ -85,25 +83,12 @@ def solve_poses(
     anchors_w: Tensor,
     tags_b: Tensor,
     *,
-    planar: bool = False,
-    height: float | None = None,
-    residual: str = "squared",
-    robust: str | None = None,
-    robust_scale: float = 0.1,
     init: Tensor | None = None,
-    max_iters: int = 30,
-    tol: float = 1e-8,
-    step_tol: float = 1e-5,
-    max_dop: float = 100.0,
-    max_residual: float = 1.0,
-    min_anchors: int = 0,
-    side: float | None = None,
-    rotation: bool | None = None,
-    mirror_threshold: float = MIRROR_THRESHOLD,
-    mirror_tol: float = MIRROR_TOL,
     dtype: torch.dtype = torch.float64,
+    **options,
 ) -> LSResult:
-    """Solve the body pose of every frame from its ranges.
+    """Solve the body pose of every frame from its ranges: one `FrameSolver` problem (its
+    options, keyword-only, with their defaults there) run over the frames.
 
     Args:
         ranges: [T, M, A] ranges in metres (ignored where ``mask`` is False).
@@ -140,25 +125,7 @@ def solve_poses(
     ranges = _numpy(ranges)
     mask = _numpy(mask, bool) & np.isfinite(ranges) & (ranges > 0)
     T, d = len(ranges), np.where(mask, ranges, 0.0)
-    solver = FrameSolver(
-        _numpy(anchors_w),
-        _numpy(tags_b),
-        planar=planar,
-        height=height,
-        residual=residual,
-        robust=robust,
-        robust_scale=robust_scale,
-        max_dop=max_dop,
-        max_residual=max_residual,
-        min_anchors=min_anchors,
-        max_iters=max_iters,
-        tol=tol,
-        step_tol=step_tol,
-        rotation=rotation,
-        side=side,
-        mirror_threshold=mirror_threshold,
-        mirror_tol=mirror_tol,
-    )
+    solver = FrameSolver(_numpy(anchors_w), _numpy(tags_b), **options)
     start = np.full((T, 7), np.nan) if init is None else operand(_numpy(init)).reshape(T, 7)
     poses, cost, dop = np.empty((T, 7)), np.empty(T), np.empty(T)
     status, iters = np.empty(T, dtype=np.int8), np.zeros(T, dtype=np.int64)
