@@ -337,38 +337,19 @@ def _cholesky(Mat, L):
 
 
 @_kernel
-def _solve_linear(Mat, rhs, out, work):
-    """out = Mat^-1 rhs by Gaussian elimination with partial pivoting (LAPACK gesv's LU);
-    False where a pivot is exactly 0 (a singular matrix)."""
-    P = Mat.shape[0]
-    for i in range(P):
-        for j in range(P):
-            work[i, j] = Mat[i, j]
-        out[i] = rhs[i]
-    for c in range(P):
-        piv, best = c, abs(work[c, c])
-        for i in range(c + 1, P):
-            v = abs(work[i, c])
-            if v > best:
-                piv, best = i, v
-        if work[piv, c] == 0.0:
-            return False
-        if piv != c:
-            for j in range(P):
-                work[c, j], work[piv, j] = work[piv, j], work[c, j]
-            out[c], out[piv] = out[piv], out[c]
-        for i in range(c + 1, P):
-            f = work[i, c] / work[c, c]
-            if f != 0.0:
-                for j in range(c + 1, P):
-                    work[i, j] -= f * work[c, j]
-                out[i] -= f * out[c]
-    for i in range(P - 1, -1, -1):
+def _cho_solve(L, rhs, out):
+    """out = (L L^T)^-1 rhs for the lower Cholesky factor L [P,P] (`_cholesky`)."""
+    P = L.shape[0]
+    for i in range(P):  # L y = rhs
+        v = rhs[i]
+        for k in range(i):
+            v -= L[i, k] * out[k]
+        out[i] = v / L[i, i]
+    for i in range(P - 1, -1, -1):  # L^T out = y
         v = out[i]
-        for j in range(i + 1, P):
-            v -= work[i, j] * out[j]
-        out[i] = v / work[i, i]
-    return True
+        for k in range(i + 1, P):
+            v -= L[k, i] * out[k]
+        out[i] = v / L[i, i]
 
 
 @_kernel
@@ -627,20 +608,13 @@ def _dop(S, H):
     for i in range(P):
         if L[i, i] < 1e-5:
             return math.inf
-    Li = np.zeros((P, P))  # L^-1 (lower triangular); H^-1 = s Li^T Li s
-    for j in range(P):
-        Li[j, j] = 1.0 / L[j, j]
-        for i in range(j + 1, P):
-            v = 0.0
-            for k in range(j, i):
-                v -= L[i, k] * Li[k, j]
-            Li[i, j] = v / L[i, i]
+    e, col = np.zeros(P), np.empty(P)
     trace = 0.0
-    for i in range(2 if S.planar else 3):
-        col = 0.0
-        for k in range(P):
-            col += Li[k, i] * Li[k, i]
-        trace += col * s[i] * s[i]
+    for i in range(2 if S.planar else 3):  # (H^-1)_ii = s_i^2 (Hs^-1)_ii
+        e[i] = 1.0
+        _cho_solve(L, e, col)
+        e[i] = 0.0
+        trace += col[i] * s[i] * s[i]
     value = math.sqrt(_max(trace, 0.0))
     return value if math.isfinite(value) else math.inf
 
@@ -663,8 +637,7 @@ def _levenberg_marquardt(S, d, wm, x, R):
     newton = S.squared and S.robust == 0
     H, g, C = np.empty((P, P)), np.empty(P), np.empty((P, P))
     H2, g2, C2 = np.empty((P, P)), np.empty(P), np.empty((P, P))
-    Am, Hl, ApC = np.empty((P, P)), np.empty((P, P)), np.empty((P, P))
-    L, work = np.empty((P, P)), np.empty((P, P))
+    Am, Hl, ApC, L = np.empty((P, P)), np.empty((P, P)), np.empty((P, P)), np.empty((P, P))
     dx, rhs = np.empty(P), np.empty(P)
     xc, Rc = np.empty(3), np.empty((3, 3))
     cost = evaluate(S, d, wm, S.squared, S.robust, newton, x, R, H, g, C)
@@ -677,19 +650,21 @@ def _levenberg_marquardt(S, d, wm, x, R):
                 Am[i, j] = H[i, j]
                 Hl[i, j] = H[i, j]
             Am[i, i] += lam * _max(H[i, i], 1e-12) + 1e-12
+        factored = False
         if newton:  # Newton where its damped Hessian is positive definite
             for i in range(P):
                 for j in range(P):
                     ApC[i, j] = Am[i, j] + C[i, j]
-            if _cholesky(ApC, L):
+            factored = _cholesky(ApC, L)
+            if factored:
                 for i in range(P):
                     for j in range(P):
-                        Am[i, j] = ApC[i, j]
                         Hl[i, j] += C[i, j]
+        if not (factored or _cholesky(Am, L)):
+            break
         for i in range(P):
             rhs[i] = -g[i]
-        if not _solve_linear(Am, rhs, dx, work):
-            break
+        _cho_solve(L, rhs, dx)
         step(S, x, R, dx, xc, Rc)
         cost2 = evaluate(S, d, wm, S.squared, S.robust, newton, xc, Rc, H2, g2, C2)
         better = math.isfinite(cost2) and cost2 < cost
@@ -810,7 +785,7 @@ def _linear_start(S, d, wm, side, x, R):
     need = 4 if S.lin_mode == LIN_3D else 3
     q = np.zeros((M, 3))
     w = np.zeros(M)
-    AtA, work = np.empty((n, n)), np.empty((n, n))
+    AtA, L = np.empty((n, n)), np.empty((n, n))
     Atb, sol = np.empty(n), np.empty(n)
     qf = np.empty(3)
     for m in range(M):
@@ -836,8 +811,9 @@ def _linear_start(S, d, wm, side, x, R):
         ridge = 1e-9 * _max(trace / n, 1.0)
         for i in range(n):
             AtA[i, i] += ridge
-        if not _solve_linear(AtA, Atb, sol, work):
+        if not _cholesky(AtA, L):
             continue
+        _cho_solve(L, Atb, sol)
         w[m] = 1.0
         qf[0], qf[1] = sol[0], sol[1]
         if S.lin_mode == LIN_3D:

@@ -104,12 +104,6 @@ class RangingOdometry(nn.Module):
         except ValueError as e:
             raise ValueError(f"model {self.name}: {e}") from None
 
-    def check_rotation_correction(self, value: str) -> None:
-        try:
-            self.filter.check_rotation_correction(value)
-        except ValueError as e:
-            raise ValueError(f"model {self.name}: {e}") from None
-
     @property
     def step_inputs(self) -> tuple[str, ...]:
         """The per-step tensors `step` reads (besides the static ones)."""

@@ -147,9 +147,9 @@ def checked_rotation_correction(model: RangingOdometry, value: str | None, key: 
     if value is None:
         return None
     try:
-        model.check_rotation_correction(str(value))
+        model.filter.check_rotation_correction(str(value))
     except ValueError as e:
-        raise ConfigError(key, str(e)) from None
+        raise ConfigError(key, f"model {model.name}: {e}") from None
     return str(value)
 
 
