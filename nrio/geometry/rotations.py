@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import roma
 import torch
 from torch import Tensor
@@ -10,6 +12,27 @@ from torch import Tensor
 def rotmat_to_6d(R: Tensor) -> Tensor:
     """First two columns of rotation matrices [..., 3, 3] -> [..., 6] (continuous; Zhou 2019)."""
     return R[..., :, :2].transpose(-1, -2).reshape(*R.shape[:-2], 6)
+
+
+# [9, 3]: row 3 i + j of the map w -> [w]x, the cross-product matrix ([w]x v = w x v)
+_SKEW = torch.tensor(
+    [[0, 0, 0], [0, 0, -1], [0, 1, 0], [0, 0, 1], [0, 0, 0], [-1, 0, 0], [0, -1, 0], [1, 0, 0],
+     [0, 0, 0]],
+    dtype=torch.float64,
+)  # fmt: skip
+_EYE = torch.eye(3, dtype=torch.float64)
+
+
+def rotvec_to_rotmat(w: Tensor) -> Tensor:
+    """Rotation matrices [..., 3, 3] of rotation vectors [..., 3]: Rodrigues' formula
+    ``cos(t) I + sin(t)/t [w]x + (1 - cos t)/t^2 w w^T`` (t = |w|), its coefficients as sincs,
+    exact and differentiable at t = 0. The same function as `roma.rotvec_to_rotmat` in half of
+    its tensor operations: the online step's rotation updates, at batch 1, are bound by them."""
+    t = torch.linalg.vector_norm(w, dim=-1)[..., None, None]
+    half = torch.sinc(t / (2 * math.pi))  # sin(t/2) / (t/2)
+    K = (_SKEW.to(w) @ w[..., None]).view(*w.shape[:-1], 3, 3)
+    wwT = w[..., :, None] * w[..., None, :]
+    return torch.cos(t) * _EYE.to(w) + torch.sinc(t / math.pi) * K + 0.5 * half * half * wwT
 
 
 def yaw_of(R: Tensor) -> Tensor:
@@ -54,7 +77,7 @@ def level_with_gravity(R: Tensor, f_b: Tensor) -> Tensor:
     u = f_b / norm.clamp_min(1e-9)
     up = torch.zeros_like(u)
     up[..., 2] = 1.0
-    tilt = roma.rotvec_to_rotmat(_rotvec_between(u, up))  # takes u (in B) to up
+    tilt = rotvec_to_rotmat(_rotvec_between(u, up))  # takes u (in B) to up
     yaw = yaw_of(R) - yaw_of(tilt)
     out = yaw_rotmat(yaw) @ tilt
     return torch.where(norm[..., None] > 1e-6, out, R)

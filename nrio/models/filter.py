@@ -24,12 +24,11 @@ import math
 from collections.abc import Callable
 from typing import NamedTuple
 
-import roma
 import torch
 from torch import Tensor, nn
 
 from nrio.geometry.nominal import points_n_to_w, points_w_to_n, rotations_w_to_n
-from nrio.geometry.rotations import level_with_gravity, yaw_of, yaw_rotmat
+from nrio.geometry.rotations import level_with_gravity, rotvec_to_rotmat, yaw_of, yaw_rotmat
 from nrio.models.measurement import Measurement
 
 ROTATION_CORRECTIONS = ("graph", "none", "ranging")
@@ -292,7 +291,7 @@ class PoseFilter(nn.Module):
             outputs["gain"] = K
         p_n = prior.p_n + torch.where(has, correction, torch.zeros_like(prior.p_n))
         turn = has if self._rotation_correction == "graph" else torch.zeros_like(has)
-        dR = roma.rotvec_to_rotmat(torch.where(turn, meas.rotation, torch.zeros_like(p_n)))
+        dR = rotvec_to_rotmat(torch.where(turn, meas.rotation, torch.zeros_like(p_n)))
         R_n = prior.R_n @ dR
         p_w, R_w = points_n_to_w(p_n, c, Rn), Rn @ R_n
         planar = x["planar"][:, None]  # a planar body stays level at its known height

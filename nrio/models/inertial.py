@@ -23,10 +23,10 @@ Two additions to the paper, both because the fusion runs from short training win
 
 from __future__ import annotations
 
-import roma
 import torch
 from torch import Tensor, nn
 
+from nrio.geometry.rotations import rotvec_to_rotmat
 from nrio.models.uwb_gat import mlp
 
 IMU_IN = 8  # per sample: a^W dt-scaled (3), w^W (3), dt (1), valid (1)
@@ -155,7 +155,7 @@ class InertialNet(nn.Module):
         delta_p = dp_kin + corr[:, :3] * self.delta_scale
         if self.gyro_correction:
             dtheta = dtheta + corr[:, 3:] * self.delta_scale
-        delta_R = roma.rotvec_to_rotmat(dtheta)
+        delta_R = rotvec_to_rotmat(dtheta)
         return {
             "delta_p": delta_p,
             "delta_R": delta_R,
