@@ -343,3 +343,17 @@ def _name(tp: Any) -> str:
 
 def _show(v: Any) -> str:
     return f"{v!r} ({type(v).__name__})"
+
+
+def checked_rotation_correction(model, value: str | None, key: str) -> str | None:
+    """``value`` (None: keep the trained one) if ``model`` can take it as the rotation
+    correction of its online passes (`RangingOdometry.rotation_correction`), else a
+    `ConfigError` naming ``key`` (``ranging`` for a variant without an IMU). It only checks,
+    so that a bad value fails before any work; the caller sets it when the passes come."""
+    if value is None:
+        return None
+    try:
+        model.filter.check_rotation_correction(str(value))
+    except ValueError as e:
+        raise ConfigError(key, f"model {model.name}: {e}") from None
+    return str(value)

@@ -52,10 +52,10 @@ from nrio.lsq.bias import PairBias
 from nrio.lsq.core import STATUS_OK, matrix_to_quat, quat_to_matrix
 from nrio.lsq.frame import FrameSolver
 from nrio.models.fusion import RangingOdometry
+from nrio.training.checkpoint_io import CHECKPOINT_KEY
 from nrio.training.online import online_step
 from nrio.training.prepare import imu_sample_weights
 
-CHECKPOINT_KEY = "nrio"  # what NRIOModule adds to its checkpoints: the model's config
 PRETRAINED = "pretrained:"  # ckpt=pretrained:NAME, a checkpoint of nrio/resources/pretrained
 PRETRAINED_DIR = Path(__file__).resolve().parent / "resources" / "pretrained"
 

@@ -15,13 +15,14 @@ import torch
 from omegaconf import DictConfig, OmegaConf, open_dict
 
 from nrio.cli._hydra import hydra_entry
+from nrio.config_schema import checked_rotation_correction
 from nrio.data.errors import DataFormatError
 from nrio.data.splits import load_splits
 from nrio.evaluation.compare import trained_run
 from nrio.evaluation.report import print_table
 from nrio.evaluation.runner import evaluate_method, write_json
 from nrio.localizer import checkpoint_path, load_model
-from nrio.training.online import ModelMethod, checked_rotation_correction
+from nrio.training.online import ModelMethod
 
 log = logging.getLogger("nrio.predict")
 

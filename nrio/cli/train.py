@@ -20,7 +20,7 @@ from lightning.pytorch.callbacks import LearningRateMonitor, ProgressBar
 from omegaconf import DictConfig, OmegaConf, open_dict
 
 from nrio.cli._hydra import hydra_entry
-from nrio.config_schema import ConfigError, validate_config
+from nrio.config_schema import ConfigError, checked_rotation_correction, validate_config
 from nrio.data.errors import DataFormatError
 from nrio.evaluation.report import print_table
 from nrio.evaluation.runner import evaluate_method, write_json
@@ -33,7 +33,7 @@ from nrio.training.checkpoint_io import (
     newest_valid_checkpoint,
 )
 from nrio.training.module import NRIOModule, check_compile_backend
-from nrio.training.online import ModelMethod, checked_rotation_correction
+from nrio.training.online import ModelMethod
 from nrio.training.prepare import height_prior
 
 log = logging.getLogger("nrio.train")

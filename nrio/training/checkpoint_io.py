@@ -31,6 +31,7 @@ from lightning.pytorch.plugins.io import TorchCheckpointIO
 log = logging.getLogger("nrio.checkpoint")
 
 PREV_SUFFIX = ".prev"
+CHECKPOINT_KEY = "nrio"  # what NRIOModule adds to its checkpoints: the model's config
 
 
 class CorruptCheckpointError(RuntimeError):
@@ -156,7 +157,7 @@ def strip_checkpoint(src: str | Path, dst: str | Path) -> Path:
     ``nrio`` entry: the model's config, its ULS prior options, range biases, step assembly),
     without the optimizer and callback states: the checkpoints shipped with the package."""
     ckpt = load_checkpoint(src)
-    slim = {"state_dict": ckpt["state_dict"], "nrio": ckpt.get("nrio")}
+    slim = {"state_dict": ckpt["state_dict"], CHECKPOINT_KEY: ckpt.get(CHECKPOINT_KEY)}
     dst = Path(dst)
     dst.parent.mkdir(parents=True, exist_ok=True)
     torch.save(slim, dst)

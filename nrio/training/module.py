@@ -16,6 +16,7 @@ from torch import Tensor
 
 from nrio.geometry.rotations import level_with_gravity
 from nrio.models.fusion import RangingOdometry
+from nrio.training.checkpoint_io import CHECKPOINT_KEY
 from nrio.training.guards import NonFiniteGuard
 from nrio.training.losses import CombinedLoss
 
@@ -246,8 +247,6 @@ class NRIOModule(L.LightningModule):
         plt.close(fig)
 
     def on_save_checkpoint(self, checkpoint: dict) -> None:
-        from nrio.localizer import CHECKPOINT_KEY
-
         checkpoint[CHECKPOINT_KEY] = {"version": 1, **self.config}
 
     def parameter_groups(self) -> list[dict]:

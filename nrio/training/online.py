@@ -137,22 +137,6 @@ def run_online_many(
     return out
 
 
-def checked_rotation_correction(model: RangingOdometry, value: str | None, key: str) -> str | None:
-    """``value`` (None: keep the trained one) if ``model`` can take it as the rotation
-    correction of its online passes (`RangingOdometry.rotation_correction`), else a
-    `ConfigError` naming ``key`` (``ranging`` for a variant without an IMU). It only checks,
-    so that a bad value fails before any work; the caller sets it when the passes come."""
-    from nrio.config_schema import ConfigError
-
-    if value is None:
-        return None
-    try:
-        model.filter.check_rotation_correction(str(value))
-    except ValueError as e:
-        raise ConfigError(key, f"model {model.name}: {e}") from None
-    return str(value)
-
-
 def _pad_steps(v: torch.Tensor, T: int, key: str) -> torch.Tensor:
     """Pad a per-step tensor to T steps by repeating its last step, without measurements."""
     n = len(v)
