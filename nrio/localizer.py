@@ -158,11 +158,7 @@ class Localizer:
             "planar": torch.tensor([self.planar]),
             "height": torch.tensor([float(height or 0.0)], dtype=f),
         }
-        self._no_uls = (
-            torch.zeros(1, 7, dtype=torch.float64),
-            torch.eye(3, dtype=f)[None],
-            torch.zeros(1, dtype=torch.bool),
-        )
+        self._np_dtype = torch.empty(0, dtype=f).numpy().dtype  # the inputs, cast in numpy
         kw = {k: v for k, v in self.uls.items() if k != "dtype"}  # dtype: of solve_poses' outputs
         if kw.pop("init", None) is not None:
             raise ValueError("the Localizer's ULS starts from its linear initialisation")
@@ -306,44 +302,42 @@ class Localizer:
         if self.range_bias is not None:
             ranges = ranges - self.range_bias
         ranges = np.where(mask, ranges, 0.0)
-        f = self.dtype
         c, Rn = self._tracker.update(mask.any(axis=0))
         if self.state is not None and not self.model.use_ls:
             # UG / IR-UG read the ULS pose only to start from: no solve once running.
-            uls_pose, uls_R, uls_valid = self._no_uls
+            uls_pose, uls_ok = np.r_[0.0, 0, 0, 0, 0, 0, 1], False
         else:
-            pose, status, _, _ = self._uls.solve_uls(ranges, mask)
-            uls_pose = torch.from_numpy(pose)[None]
-            uls_R = torch.from_numpy(quat_to_matrix(pose[3:])).to(f)[None]
-            uls_valid = torch.tensor([status == STATUS_OK])
+            uls_pose, status, _, _ = self._uls.solve_uls(ranges, mask)
+            uls_ok = status == STATUS_OK
+        npf = self._np_dtype
         x = dict(self._static)
         x.update(
-            n_center=torch.from_numpy(c).to(f)[None],
-            n_rot=torch.from_numpy(Rn).to(f)[None],
-            ranges=torch.from_numpy(ranges).to(f)[None],
-            mask=torch.from_numpy(mask)[None],
-            uls_pos_w=uls_pose[:, :3].to(f),
-            uls_R_w=uls_R,
-            uls_valid=uls_valid,
+            n_center=torch.from_numpy(c.astype(npf)[None]),
+            n_rot=torch.from_numpy(Rn.astype(npf)[None]),
+            ranges=torch.from_numpy(ranges.astype(npf)[None]),
+            mask=torch.from_numpy(mask[None]),
+            uls_pos_w=torch.from_numpy(uls_pose[None, :3].astype(npf)),
+            uls_R_w=torch.from_numpy(quat_to_matrix(uls_pose[3:]).astype(npf)[None]),
+            uls_valid=torch.tensor([uls_ok]),
         )
         first = self._t_prev is None  # a step without a previous one: no interval to run
         dt = 0.0 if first else float(t) - self._t_prev
         if self.model.uses_imu:
             x.update(self._imu_inputs(imu_t, imu, dt))
         self._t_prev = float(t)
-        can_start = uls_valid & (not first)
-        if not (self.valid or bool(can_start[0])):  # nothing to start from yet
-            return uls_pose[0].double().numpy()
-        started = torch.tensor([self.valid])
+        can_start = uls_ok and not first
+        if not (self.valid or can_start):  # nothing to start from yet
+            return uls_pose
+        started, can_start = torch.tensor([self.valid]), torch.tensor([can_start])
         self.state, now, (p, R) = online_step(self.model, self.state, started, x, can_start)
         self.valid = bool(now[0])
-        pose = np.concatenate([p[0].double().numpy(), matrix_to_quat(R[0].double().numpy())])
+        p, R = p.numpy()[0].astype(np.float64), R.numpy()[0].astype(np.float64)
+        pose = np.concatenate([p, matrix_to_quat(R)])
         if not np.isfinite(pose).all():
             raise FloatingPointError(f"{self.model.name}: non-finite pose at t={t}")
         return pose
 
     def _imu_inputs(self, imu_t, imu, dt: float) -> dict[str, torch.Tensor]:
-        f = self.dtype
         if imu is None or imu_t is None or len(imu_t) == 0:  # no sample: a masked empty slot
             samples, weights, mask = np.zeros((1, 6)), np.zeros(1), np.zeros(1, dtype=bool)
         else:
@@ -352,9 +346,10 @@ class Localizer:
             weights = imu_sample_weights(imu_t, self._imu_t_prev, self.max_imu_gap)
             mask = np.ones(len(imu_t), dtype=bool)
             self._imu_t_prev = float(imu_t[-1])
+        npf = self._np_dtype
         return {
-            "imu": torch.from_numpy(samples).to(f)[None],
-            "imu_dt": torch.from_numpy(weights).to(f)[None],
-            "imu_mask": torch.from_numpy(mask)[None],
-            "step_dt": torch.tensor([dt], dtype=f),
+            "imu": torch.from_numpy(samples.astype(npf)[None]),
+            "imu_dt": torch.from_numpy(weights.astype(npf)[None]),
+            "imu_mask": torch.from_numpy(mask[None]),
+            "step_dt": torch.tensor([dt], dtype=self.dtype),
         }

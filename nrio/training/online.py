@@ -62,6 +62,9 @@ def online_step(
     (p [B,3], R [B,3,3]): the estimate of a started run, the step's ULS pose of another (not an
     estimate).
     """
+    if state is not None and bool(started.all()):  # every run is running (a Localizer's steps)
+        state, _ = model.step(state, x)
+        return state, started, (state["p"], state["R"])
     begin = ~started & can_start
     now = started | begin
     if bool(begin.any()) or state is None:
