@@ -28,8 +28,6 @@ recipe: full             # set by the recipe group (conf/recipe/): full | paper
 ir:
   rotation_correction: graph   # graph (the paper's) | none | ranging (filter.py)
   correction_gain: full        # full (the paper's) | learned (filter.py)
-  tilt_gain: 0.0               # roll and pitch levelled toward the specific force (0: off)
-  gyro_correction: true        # the IR's delta head also corrects the gyro increment
 threads: null            # torch intra-op threads (null: torch's default)
 ckpt_path: null          # resume: a checkpoint path, or "last"
 windows:                 # the datamodule (datamodules.WindowDataModule)

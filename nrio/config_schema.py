@@ -90,7 +90,6 @@ CHECKS: dict[str, dict[str, tuple]] = {
         "max_speed": _POSITIVE,
         "max_accel_bias": _POSITIVE,
         "heading_gain": ("in (0, 1]", lambda v: 0 < v <= 1),
-        "tilt_gain": ("in [0, 1]", lambda v: 0 <= v <= 1),
         "heading_huber": _POSITIVE,
         "max_heading_step": _POSITIVE,
         "process_noise": _POSITIVE,
@@ -223,8 +222,6 @@ class IRSchema:
 
     rotation_correction: str = _f("graph", CHECKS["model"]["rotation_correction"])
     correction_gain: str = _f("full", CHECKS["model"]["correction_gain"])
-    tilt_gain: float = _f(0.0, CHECKS["model"]["tilt_gain"])
-    gyro_correction: bool = True
 
 
 @dataclass

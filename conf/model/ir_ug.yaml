@@ -16,10 +16,7 @@ rotation_correction: ${oc.select:ir.rotation_correction,graph}
 # step of the range residuals through the tags' lever arms (filter.py)
 heading_gain: 0.05      # fraction of the per-frame yaw step applied per step
 heading_huber: 0.3      # m, range residuals beyond it are down-weighted
-max_heading_step: 0.02  # rad, bound on one step's turn (the yaw step's and the levelling's)
-# each step turns roll and pitch by tilt_gain x the angle between the step's mean specific
-# force and the carried velocity's change plus gravity (0: off; filter.py); top-level ir.tilt_gain
-tilt_gain: ${oc.select:ir.tilt_gain,0.0}
+max_heading_step: 0.02  # rad, bound on one step's turn
 # correction_gain=learned: a Kalman-like gain per axis applies the graph's translation, from the
 # prior's variance (carried, grown by a learned process noise) and the graph's own variance of
 # its correction (filter.py); full (the paper's) applies it whole

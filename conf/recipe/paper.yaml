@@ -18,8 +18,6 @@ model:
 ir:
   rotation_correction: graph
   correction_gain: full
-  tilt_gain: 0.0
-  gyro_correction: true
 loss:
   lambda_rel: 1.0
 callbacks:

@@ -12,8 +12,7 @@ W), the IMU network's GRU state ``h``, and with the learned gain the prior posit
    (``graph``, the paper's), ignored (``none``: the IMU's alone) or replaced by a damped yaw
    step from the range residuals through the tags' lever arms (``ranging``); a planar body
    kept level at its height; the velocity and bias corrected like an alpha-beta-gamma
-   filter's by learned gains times the update's innovation; roll and pitch optionally
-   levelled toward the specific force (``tilt_gain``, a complementary filter's levelling).
+   filter's by learned gains times the update's innovation.
 
 Its start (`initial_state`) is a pose, levelled with the first step's specific force for the
 IMU variants, its height optionally fused with the train flights' heights.
@@ -75,12 +74,6 @@ class PoseFilter(nn.Module):
         ``heading_gain`` of the Gauss-Newton yaw step of the range residuals at the new
         position through the tags' lever arms (Huber-weighted at ``heading_huber``, at most
         ``max_heading_step`` rad a step). Both may be switched on a trained model.
-    tilt_gain: IMU variants; 0 (the paper's): off. Else each step turns roll and pitch by this
-        fraction of the angle between the step's mean specific force (rotated to W) and the
-        carried velocity's change plus gravity, about a horizontal axis (never the yaw; at
-        most ``max_heading_step`` rad a step). The gyro alone, with or without the IR's
-        learned correction, leaves the tilt to drift, and a tilt leaks gravity into the
-        velocity (docs/results/log/training-setup.md, divergence).
     velocity_gain, bias_gain: initial gains (learned, per axis) of the velocity and
         accelerometer-bias corrections by the update's innovation (IMU variants).
     max_speed, max_accel_bias: bounds (m/s, m/s^2 per axis) on the carried velocity and bias.
@@ -97,7 +90,6 @@ class PoseFilter(nn.Module):
         heading_gain: float = 0.05,
         heading_huber: float = 0.3,
         max_heading_step: float = 0.02,
-        tilt_gain: float = 0.0,
         velocity_gain: float = 0.2,
         bias_gain: float = 0.02,
         max_speed: float = 20.0,
@@ -136,11 +128,6 @@ class PoseFilter(nn.Module):
             raise ValueError(f"heading_gain must be in (0, 1], not {heading_gain!r}")
         self.heading_gain, self.heading_huber = float(heading_gain), float(heading_huber)
         self.max_heading_step = float(max_heading_step)
-        if not 0 <= tilt_gain <= 1:
-            raise ValueError(f"tilt_gain must be in [0, 1], not {tilt_gain!r}")
-        if tilt_gain and inertial is None:
-            raise ValueError("tilt_gain needs an IMU variant (ir_ug, ir_ulsg)")
-        self.tilt_gain = float(tilt_gain)
         self.max_speed, self.max_accel_bias = float(max_speed), float(max_accel_bias)
         if inertial is not None:
             self.velocity_gain_logit = nn.Parameter(_logit(velocity_gain).expand(3).clone())
@@ -311,17 +298,13 @@ class PoseFilter(nn.Module):
         p_w = torch.where(planar, torch.cat([p_w[:, :2], x["height"][:, None]], dim=-1), p_w)
         if self._rotation_correction == "ranging":
             R_w = yaw_rotmat(self._ranging_yaw_step(x, p_w, R_w)) @ R_w
-        new_state = {"p": p_w}
+        R_w = torch.where(planar[..., None], yaw_rotmat(yaw_of(R_w)), R_w)
+        new_state = {"p": p_w, "R": R_w}
         if self.uses_imu:
             new_state.update(self._velocity_and_bias(state, prior, p_w, x["step_dt"]))
-            if self.tilt_gain > 0:
-                accel = (new_state["v"] - state["v"]) / x["step_dt"].clamp_min(1e-3)[:, None]
-                R_w = self._level(x, R_w, accel) @ R_w
             outputs["delta_w"] = prior.imu["delta_p"]
             if self.learned_gain:
                 new_state["P"] = P
-        R_w = torch.where(planar[..., None], yaw_rotmat(yaw_of(R_w)), R_w)
-        new_state["R"] = R_w
         outputs.update(
             p_w=p_w, R_w=R_w, p_n=points_w_to_n(p_w, c, Rn), R_n=rotations_w_to_n(R_w, Rn)
         )
@@ -345,21 +328,6 @@ class PoseFilter(nn.Module):
             "b": b.clamp(-self.max_accel_bias, self.max_accel_bias),
             "h": prior.imu["h"],
         }
-
-    def _level(self, x: dict[str, Tensor], R_w: Tensor, accel_w: Tensor) -> Tensor:
-        """[B,3,3] the ``tilt_gain`` turn in W: the step's mean specific force, rotated to W,
-        turned toward ``accel_w + g`` (``accel_w``: the change of the carried velocity, which the
-        updates keep on the truth, so over the gain's time constant it averages to the true
-        acceleration). Its axis is horizontal: it corrects roll and pitch, never the yaw."""
-        f_w = (R_w @ self.mean_specific_force(x["imu"], x["imu_mask"])[..., None])[..., 0]
-        target = accel_w + accel_w.new_tensor([0.0, 0.0, self.inertial.gravity])
-        axis = torch.linalg.cross(f_w, target)
-        axis = axis / (f_w.norm(dim=-1) * target.norm(dim=-1)).clamp_min(1e-6)[:, None]  # sin
-        turn = self.tilt_gain * axis
-        norm = turn.norm(dim=-1, keepdim=True)
-        return rotvec_to_rotmat(
-            turn * (self.max_heading_step / norm.clamp_min(self.max_heading_step))
-        )
 
     def _ranging_yaw_step(self, x: dict[str, Tensor], p_w: Tensor, R_w: Tensor) -> Tensor:
         """[B] the ``ranging`` turn (rad about W's z) at the pose (p_w, R_w).

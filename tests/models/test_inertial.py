@@ -12,11 +12,9 @@ import roma
 import torch
 
 from nrio.data.synthetic import make_sequence
-from nrio.geometry.nominal import points_w_to_n
 from nrio.geometry.rotations import yaw_of, yaw_rotmat
-from nrio.models.fusion import STATIC_INPUTS, RangingOdometry
+from nrio.models.fusion import RangingOdometry
 from nrio.models.inertial import InertialNet
-from nrio.models.measurement import Measurement
 from nrio.models.uwb_gat import UWBGraphNet
 from nrio.sim.generate import Simulator, load_scene_config
 from nrio.training.online import run_online
@@ -279,10 +277,6 @@ def test_ranging_options_are_checked():
     ir = functools.partial(InertialNet, feat_dim=4, channels=8, hidden=16)
     with pytest.raises(ValueError, match="heading_gain must be in"):
         RangingOdometry(net, name="ir_ug", inertial=ir, heading_gain=0.0)
-    with pytest.raises(ValueError, match="tilt_gain must be in"):
-        RangingOdometry(net, name="ir_ug", inertial=ir, tilt_gain=-0.1)
-    with pytest.raises(ValueError, match="tilt_gain needs an IMU variant"):
-        RangingOdometry(net, name="ug", tilt_gain=0.02)
 
 
 def test_gyro_correction_off_is_the_strapdown_increment(flight):
@@ -305,80 +299,3 @@ def test_gyro_correction_off_is_the_strapdown_increment(flight):
     ir.gyro_correction = True
     again = ir(*args)
     assert not torch.allclose(again["delta_R"], out["delta_R"])
-
-
-def _level_inputs(true: torch.Tensor):
-    """A step at rest: the accelerometer sees gravity in B."""
-    f_b = true.transpose(-1, -2) @ torch.tensor([0.0, 0.0, 9.81], dtype=torch.float64)
-    imu = torch.cat([f_b, torch.zeros_like(f_b)], -1)[:, None].expand(1, 5, 6)
-    return {"imu": imu, "imu_mask": torch.ones(1, 5, dtype=torch.bool)}
-
-
-def test_levelling_turns_the_tilt_back_and_leaves_the_yaw():
-    """``tilt_gain``: at rest (the specific force is gravity, seen in B) an estimate tilted by
-    6 deg is turned back onto the truth by a gain-1 step about a horizontal axis; a smaller
-    gain turns it by that fraction, and the turn is bounded by ``max_heading_step``."""
-    filt = _ir_model(True).double().filter
-    true = roma.rotvec_to_rotmat(torch.tensor([[0.0, 0.0, 0.7]], dtype=torch.float64))
-    x = _level_inputs(true)
-    tilted = roma.rotvec_to_rotmat(torch.tensor([[0.1047, 0.0, 0.0]], dtype=torch.float64)) @ true
-    still = torch.zeros(1, 3, dtype=torch.float64)
-    filt.tilt_gain, filt.max_heading_step = 1.0, 1.0
-    turn = filt._level(x, tilted, still)
-    assert roma.rotmat_geodesic_distance(turn @ tilted, true).item() < 1e-3
-    assert roma.rotmat_to_rotvec(turn)[0, 2].abs().item() < 1e-9  # a horizontal axis
-    filt.tilt_gain = 0.1
-    angle = roma.rotmat_geodesic_distance(filt._level(x, tilted, still), torch.eye(3).double())
-    assert abs(angle.item() - 0.1 * math.sin(0.1047)) < 1e-6
-    filt.tilt_gain, filt.max_heading_step = 1.0, 0.02
-    angle = roma.rotmat_geodesic_distance(filt._level(x, tilted, still), torch.eye(3).double())
-    assert abs(angle.item() - 0.02) < 1e-9
-
-
-def test_levelling_holds_the_tilt_of_a_strapdown_run(flight):
-    """Over a flight, with a gyro that drifts (a rate bias about x) and positions measured
-    without error (the filter alone, fed the true translation each step), a strapdown IR's
-    tilt grows without the levelling, and the levelling holds it at a fraction of that."""
-    _, prep = flight
-    batch = {k: v[None] for k, v in prep.items()}
-    biased = batch["imu"].clone()
-    biased[..., 3] = biased[..., 3] + 0.02  # rad/s about the body's x
-    batch["imu"] = biased
-    tilts = {}
-    for gain in (0.0, 0.05):
-        torch.manual_seed(0)
-        net = functools.partial(UWBGraphNet, hidden=16, heads=2, layers=2)
-        ir = functools.partial(
-            InertialNet, feat_dim=8, channels=8, hidden=16, gyro_correction=False
-        )
-        model = RangingOdometry(
-            net,
-            name="ir_ug",
-            inertial=ir,
-            use_ls=False,
-            rotation_correction="none",
-            tilt_gain=gain,
-        ).double()
-        filt = model.filter
-        state = model.initial_state(batch["gt_p_w"][:, 0], batch["gt_R_w"][:, 0])
-        z_est = []
-        with torch.no_grad():
-            for k in range(batch["ranges"].shape[1]):
-                x = {key: batch[key] for key in STATIC_INPUTS}
-                x.update({key: batch[key][:, k] for key in model.step_inputs})
-                frame = model.frames(x["n_center"], x["n_rot"])
-                prior = filt.predict(state, x, frame)
-                truth_n = points_w_to_n(batch["gt_p_w"][:, k], *frame)
-                meas = Measurement(
-                    truth_n - prior.p_n,
-                    torch.zeros_like(prior.p_n),
-                    None,
-                    torch.ones(1, 1, dtype=torch.bool),
-                )
-                state, _ = filt.update(state, prior, meas, x, frame)
-                z_est.append(state["R"][0, :, 2])
-        z_true = batch["gt_R_w"][0, :, :, 2]
-        cos = (torch.stack(z_est) * z_true).sum(-1).clamp(-1, 1)
-        tilts[gain] = torch.rad2deg(torch.acos(cos))[-50:].mean().item()
-    assert tilts[0.0] > 5.0, tilts
-    assert tilts[0.05] < 0.5 * tilts[0.0], tilts

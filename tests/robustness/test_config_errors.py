@@ -67,8 +67,6 @@ def test_unknown_keys_are_rejected_by_hydra_struct_mode(override):
         ("range_bias=mean", None, None),
         ("ir.rotation_correction=yaw", "ir.rotation_correction", "'ranging'"),
         ("ir.correction_gain=half", "ir.correction_gain", "'learned'"),
-        ("ir.tilt_gain=2", "ir.tilt_gain", "in [0, 1]"),
-        ("ir.gyro_correction=sometimes", "ir.gyro_correction", "true or false"),
         ("model.rotation_correction=yaw", "model.rotation_correction", "'ranging'"),
         ("model.length_scale=-1", "model.length_scale", "> 0"),
         ("model.use_ls=maybe", "model.use_ls", "true or false"),

@@ -12,6 +12,4 @@ accel_scale: 1.0    # m/s^2 per input unit
 gyro_scale: 1.0     # rad/s per input unit
 vel_scale: 1.0      # m/s per input unit
 delta_scale: 0.05   # m per unit of the network's correction of the kinematic delta
-# the delta head also corrects the integrated gyro increment (false: strapdown); top-level
-# ir.gyro_correction
-gyro_correction: ${oc.select:ir.gyro_correction,true}
+gyro_correction: true  # the delta head also corrects the integrated gyro increment (false: strapdown)
