@@ -15,6 +15,9 @@ An ``nrio-predict`` run (a trained checkpoint passed over other sequences) is gr
 training run whose checkpoint it passed (its ``trained`` record, `trained_run`: scene, model,
 seed, overrides), plus its own overrides other than ``ckpt`` (``rotation_correction=ranging``):
 so that several checkpoints passed over the same new flights compare as their training runs do.
+One that names other data (``data=sim_rover_seen``) is in that data's scene, beside the
+baselines evaluated there (``nrio-eval data=sim_rover_seen``); the splits it skips
+(``data.val=[]``) are no part of its variant.
 
 A run without ``metrics.json`` is ``failed``, one whose ``metrics.json`` lacks the model's figures
 of the split is ``missing``: both are listed as rows of their own, never dropped.
@@ -28,6 +31,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import re
 from collections import defaultdict
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -42,6 +46,7 @@ from nrio.evaluation.tum import read_tum
 RUN_MARKERS = ("metrics.json", "config.yaml", ".hydra/config.yaml")
 # ckpt_path: a resumed run; ckpt: a prediction; threads: how the run was computed, not what
 GROUPING_EXCLUDED = {"seed", "model", "experiment", "ckpt_path", "ckpt", "threads"}
+PASSED_NO_SPLIT = re.compile(r"data\.(train|val|test)=\[\]")  # a prediction that skips a split
 BASELINE_ORDER = ("uls", "uls_calib", "uls_knn", "ekf_cv", "eskf")
 LOW_VALID = "estimated < 50 % of frames"  # the status of a row with a low_valid split
 METRIC_TITLES = {
@@ -151,7 +156,11 @@ def read_run(path: str | Path, split: str = "test") -> Run:
     cfg = _load_yaml(path / "config.yaml") or _load_yaml(path / ".hydra" / "config.yaml") or {}
     overrides = run_overrides(path)
     trained = cfg.get("trained") if isinstance(cfg.get("trained"), dict) else None
+    own_data = None
     if trained:  # nrio-predict: the training run's variant, plus this run's own overrides
+        own_data = next((o.split("=", 1)[1] for o in overrides if o.startswith("data=")), None)
+        # the splits it did not pass (data.val=[]) change none of its figures
+        overrides = [o for o in overrides if not PASSED_NO_SPLIT.fullmatch(o)]
         overrides = [str(o) for o in trained.get("overrides") or []] + overrides
     ov = {_override_key(o): o.split("=", 1)[1] for o in overrides if "=" in o}
     hydra_cfg = _load_yaml(path / ".hydra" / "hydra.yaml") or {}
@@ -182,8 +191,9 @@ def read_run(path: str | Path, split: str = "test") -> Run:
     except (TypeError, ValueError):
         seed = None
     # The scene: the experiment named on the command line, else the data named there, else
-    # Hydra's choices (the default experiment).
-    scene = (trained or {}).get("scene") or ov.get("experiment") or ov.get("data")
+    # Hydra's choices (the default experiment); a prediction's: the data it passed when it
+    # names other data, else its training run's.
+    scene = own_data or (trained or {}).get("scene") or ov.get("experiment") or ov.get("data")
     scene = scene or choices.get("experiment") or choices.get("data") or "-"
     extras = tuple(
         sorted(o for o in overrides if _is_grouping(o) and not o.startswith(f"data={scene}"))

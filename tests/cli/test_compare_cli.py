@@ -222,3 +222,46 @@ def test_several_run_dirs_and_eval_runs(tmp_path):
     methods = {r.method: r for r in rep.rows}
     assert methods["ug"].stats("test/ape_xy_rmse")[2] == 2
     assert methods["uls_knn"].kind == "baseline"
+
+
+def test_a_prediction_over_other_data_is_in_that_scene_beside_its_baselines(multirun, tmp_path):
+    """An nrio-predict run that names other data (``data=sim_x``) is in that data's scene, with
+    the baselines nrio-eval ran there, grouped as its training run (model, seed); the splits it
+    did not pass (``data.val=[]``) make no variant. Without other data it stays in its training
+    run's scene."""
+    from nrio.evaluation.compare import trained_run
+
+    train_run = multirun / "experiment=tunnel,model=ug,seed=1"
+    (train_run / "checkpoints").mkdir()
+    ckpt = train_run / "checkpoints" / "best.ckpt"
+    ckpt.write_bytes(b"")
+
+    def write(run: Path, overrides: list[str], cfg: dict, method: str, xy: float, xyz: float):
+        (run / ".hydra").mkdir(parents=True)
+        (run / ".hydra" / "overrides.yaml").write_text(yaml.safe_dump(overrides))
+        (run / "config.yaml").write_text(yaml.safe_dump(cfg))
+        metrics: dict = {}
+        _write_method(run, method, xy, xyz, metrics)
+        (run / "metrics.json").write_text(json.dumps(metrics))
+        return run
+
+    trained = {"trained": trained_run(ckpt, "ug")}
+    pred = write(
+        tmp_path / "pred",
+        [f"ckpt={ckpt}", "data=sim_x", "data.train=[]", "data.val=[]"],
+        trained,
+        "ug",
+        0.12,
+        0.22,
+    )
+    same = write(tmp_path / "same", [f"ckpt={ckpt}"], trained, "ug", 0.13, 0.23)
+    ev = write(
+        tmp_path / "eval", ["method=uls", "data=sim_x"], {"method": {"name": "uls"}}, "uls", *ULS
+    )
+    run = read_run(pred)
+    assert (run.scene, run.model, run.seed, run.variant) == ("sim_x", "ug", 1, "ug")
+    assert read_run(ev).scene == "sim_x"
+    assert (read_run(same).scene, read_run(same).variant) == ("tunnel", "ug")
+    rep = compare([pred, ev], tmp_path / "out", plots=False)
+    got = {(r.scene, r.kind, r.method) for r in rep.rows}
+    assert got == {("sim_x", "model", "ug"), ("sim_x", "baseline", "uls")}
