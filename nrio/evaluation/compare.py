@@ -195,9 +195,7 @@ def read_run(path: str | Path, split: str = "test") -> Run:
     # names other data, else its training run's.
     scene = own_data or (trained or {}).get("scene") or ov.get("experiment") or ov.get("data")
     scene = scene or choices.get("experiment") or choices.get("data") or "-"
-    extras = tuple(
-        sorted(o for o in overrides if _is_grouping(o) and not o.startswith(f"data={scene}"))
-    )
+    extras = tuple(sorted(o for o in overrides if _is_grouping(o) and o != f"data={scene}"))
     if status == "ok" and model is not None:
         if not any(k.startswith(f"{model}/{split}/") for k in metrics):
             status, reason = "missing", f"metrics.json has no {model}/{split}/... figures"
