@@ -15,6 +15,13 @@ import numpy as np
 RESULTS = Path(__file__).resolve().parent / "results.md"
 
 
+def lsq_core_mode() -> str:
+    """How `nrio.lsq.core` runs here: compiled by numba, or interpreted (NUMBA_DISABLE_JIT)."""
+    import numba
+
+    return "interpreted (NUMBA_DISABLE_JIT)" if numba.config.DISABLE_JIT else "numba"
+
+
 def machine() -> str:
     import torch
 

@@ -46,12 +46,11 @@ from hydra import compose, initialize_config_dir  # noqa: E402
 from hydra.utils import instantiate  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _results import machine, nearest_anchors, update_section  # noqa: E402
+from _results import lsq_core_mode, machine, nearest_anchors, update_section  # noqa: E402
 
 from nrio.config import config_dir  # noqa: E402
 from nrio.geometry.poses import tag_positions_w  # noqa: E402
 from nrio.localizer import Localizer  # noqa: E402
-from nrio.lsq.core import resolve_backend  # noqa: E402
 from nrio.sim.generate import Simulator  # noqa: E402
 from nrio.training.prepare import step_durations  # noqa: E402
 
@@ -204,7 +203,7 @@ def write_latency(rows: list[dict], repeats: int) -> None:
         "preemption by the other processes of this shared machine; 'met' judges it); of which "
         "ULS: the one-frame ULS solve inside those best-of steps (UG does not solve it once "
         "running). One-frame ULS backend: "
-        f"{resolve_backend()} (`nrio.lsq.core`, NRIO_FRAME_BACKEND). "
+        f"{lsq_core_mode()} (`nrio.lsq.core`). "
         f"Machine: {machine()}.\n\n" + "\n".join(lines),
     )
 

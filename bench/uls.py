@@ -21,12 +21,11 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _results import machine, update_section  # noqa: E402
+from _results import lsq_core_mode, machine, update_section  # noqa: E402
 
 from nrio.config import resource  # noqa: E402
 from nrio.data.folder import read_sequence  # noqa: E402
 from nrio.geometry.poses import quat_to_yaw  # noqa: E402
-from nrio.lsq.core import resolve_backend  # noqa: E402
 from nrio.lsq.reference import solve_frame_scipy  # noqa: E402
 from nrio.lsq.uls import solve_poses  # noqa: E402
 
@@ -90,7 +89,7 @@ def main() -> None:
     body = [
         f"`python bench/uls.py --threads {args.threads}` on the indoor mid track "
         f"({len(seq)} frames, 3 tags x 8 anchors, planar); `solve_poses` backend: "
-        f"{resolve_backend()} (`nrio.lsq.core`). Machine: {machine()}.",
+        f"{lsq_core_mode()} (`nrio.lsq.core`). Machine: {machine()}.",
         "",
         "| residual | solve_poses [frames/s] | scipy per frame [frames/s] | ratio "
         "| max abs diff [m] | xy RMSE [m] |",

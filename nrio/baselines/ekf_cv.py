@@ -36,9 +36,9 @@ gate rejected at least ``reinit_fraction`` of the ranges of the last ``reinit_af
 1: every one) or divergence restarts the filter from the same multilateration over the window
 ending at that step; those frames are invalid.
 
-The loop over steps and ranges runs compiled by numba where it is installed (about 1 us per
-range of a synchronous step, 2 us per step of one range) and as plain numpy otherwise (the same
-code; about 12 and 30 us); ``backend`` chooses. docs/ekf_cv.md has the measured figures.
+The loop over steps and ranges runs compiled by numba (about 1 us per range of a synchronous
+step, 2 us per step of one range) or, with ``backend="numpy"``, the same code by the interpreter
+(about 12 and 30 us). docs/ekf_cv.md has the measured figures.
 """
 
 from __future__ import annotations
@@ -154,18 +154,14 @@ def _filter_steps(
     return T, STOP_END
 
 
-_filter_steps_jit = lsq_core.jit(_filter_steps) if lsq_core.AVAILABLE else None
+_filter_steps_jit = lsq_core.jit(_filter_steps)
 
 
 def resolve_backend(backend: str) -> str:
-    """``numba`` or ``numpy`` for ``backend`` (``auto``: numba where importable)."""
+    """``numba`` or ``numpy`` for ``backend`` (``auto``: numba)."""
     if backend not in BACKENDS:
         raise ValueError(f"ekf_cv: backend {backend!r} not in {BACKENDS}")
-    if backend == "auto":
-        return "numba" if lsq_core.AVAILABLE else "numpy"
-    if backend == "numba" and not lsq_core.AVAILABLE:
-        raise ImportError("ekf_cv: backend 'numba' needs numba (pip install numba)")
-    return backend
+    return "numba" if backend == "auto" else backend
 
 
 # ----------------------------------------------------------------------------- multilateration

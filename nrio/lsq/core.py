@@ -29,35 +29,26 @@ anchors' plane. Each frame is solved a second time from its first solution refle
 that plane, and `resolve_mirror` keeps the image that explains the ranges clearly better, the
 ``side`` prior's on a tie, or flags the frame ``STATUS_AMBIGUOUS``.
 
-Backends: with numba (a dependency of nrio; `AVAILABLE`) these functions
-are compiled (``cache=True``: numba's cache next to this file, or per process where no cache
-directory is writable; a first compilation takes about half a minute). ``kernels("numpy")`` is
-this same source run by the interpreter (milliseconds per frame): the fallback without numba,
-and the reference the compiled code is tested against. No fastmath: NaN and inf behave as in
-numpy.
+Compiled by numba (``cache=True``: numba's cache next to this file, or per process where no
+cache directory is writable; a first compilation takes about half a minute), without fastmath:
+NaN and inf behave as in numpy. ``NUMBA_DISABLE_JIT=1`` (numba's own switch) runs the same
+source by the interpreter, milliseconds per frame.
 """
 
 from __future__ import annotations
 
-import importlib.util
 import math
-import os
-import sys
 import warnings
 from collections import namedtuple
 
+import numba
 import numpy as np
 
 from nrio.geometry.nominal import anchor_plane
 
-try:
-    import numba
-except ImportError:  # optional dependency: the kernels then run interpreted
-    numba = None
-
-AVAILABLE: bool = numba is not None
-# The interpreted copy of this module (`kernels`) is executed with _INTERPRETED set.
-_COMPILED: bool = AVAILABLE and not globals().get("_INTERPRETED", False)
+# A copy of this module executed with _INTERPRETED set runs its kernels uncompiled (the tests'
+# reference for the compiled code).
+_COMPILED: bool = not globals().get("_INTERPRETED", False)
 
 STATUS_OK = 0
 STATUS_TOO_FEW = 1  # fewer valid ranges than unknowns (or than ``min_anchors`` anchors)
@@ -70,50 +61,6 @@ MIRROR_SIGMA_FLOOR = 0.01  # m: the smallest range noise the mirror test assumes
 MIRROR_THRESHOLD = 10.83  # cost gap (in residual variances) of a clear winner: chi2(1) at 0.999
 MIRROR_TOL = 0.05  # m: mirror solutions whose tags lie closer than this are one solution
 LIN_3D, LIN_HEIGHT, LIN_FLAT = 0, 1, 2  # linear start: q free; q_z known; q_z from |q|^2
-
-BACKENDS = ("auto", "numba", "numpy")
-BACKEND_ENV = "NRIO_FRAME_BACKEND"
-
-
-def resolve_backend(backend: str = "auto") -> str:
-    """The backend, "numba" or "numpy", that ``backend`` names: "auto" reads
-    ``NRIO_FRAME_BACKEND`` (unset or "auto": numba where importable)."""
-    if backend not in BACKENDS:
-        raise ValueError(f"unknown FrameSolver backend {backend!r}; choose one of {BACKENDS}")
-    if backend == "auto":
-        env = os.environ.get(BACKEND_ENV, "").strip().lower() or "auto"
-        if env not in BACKENDS:
-            raise ValueError(
-                f"unknown {BACKEND_ENV}={os.environ[BACKEND_ENV]!r}; choose one of {BACKENDS}"
-            )
-        backend = env
-    if backend == "auto":
-        return "numba" if AVAILABLE else "numpy"
-    if backend == "numba" and not AVAILABLE:
-        raise ImportError(
-            "FrameSolver backend 'numba' needs numba (a dependency of nrio): pip install numba, "
-            "or use backend='numpy'"
-        )
-    return backend
-
-
-_interpreted = None
-
-
-def kernels(backend: str):
-    """The kernels of a resolved ``backend``: "numba" this module (compiled), "numpy" the same
-    source run by the interpreter (a second copy of this module, loaded once)."""
-    global _interpreted
-    if backend == "numba" or not _COMPILED:
-        return sys.modules[__name__]
-    if _interpreted is None:
-        spec = importlib.util.spec_from_file_location(__name__ + "_interpreted", __file__)
-        module = importlib.util.module_from_spec(spec)
-        module._INTERPRETED = True
-        sys.modules[spec.name] = module
-        spec.loader.exec_module(module)
-        _interpreted = module
-    return _interpreted
 
 
 def jit(fn):

@@ -4,21 +4,14 @@ Online methods that solve one step at a time use it: ULS-kNN (`solve`, from the 
 estimate) and the Localizer's ULS prior (`solve_uls`, the frame exactly as
 `nrio.lsq.uls.solve_poses` solves it: linear start, mirror test). Both run the core's kernels,
 the same as `solve_poses` over a sequence.
-
-Backends: ``FrameSolver(..., backend=...)`` "numba" runs the kernels compiled (numba installed:
-a dependency of nrio), "numpy" runs the same kernels by the
-interpreter (about 100x slower: milliseconds per frame), "auto" (the default) numba where
-importable. The environment variable ``NRIO_FRAME_BACKEND`` (numpy | numba | auto) replaces
-"auto", here and in `solve_poses`; e.g. ``NRIO_FRAME_BACKEND=numpy`` switches the compiled path
-off everywhere. The first compiled call compiles (a few seconds) or loads numba's cache from
-``nrio/lsq/__pycache__``.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from nrio.lsq.core import MIRROR_THRESHOLD, MIRROR_TOL, kernels, operand, resolve_backend
+from nrio.lsq import core
+from nrio.lsq.core import MIRROR_THRESHOLD, MIRROR_TOL, operand
 
 TAG_LINE_TOL = 0.03  # m: tags all closer than this to one line (planar: point) fix no rotation
 RESIDUALS = ("squared", "range")
@@ -70,8 +63,8 @@ class FrameSolver:
     """Levenberg-Marquardt on one frame: a problem (anchors, tags, options) set up once.
 
     The options and their defaults are `nrio.lsq.uls.solve_poses`' (documented there), which
-    runs this solver's problem over a sequence. ``backend``: "auto", "numba" or "numpy"
-    (module docstring); ``self.backend`` is the one in use.
+    runs this solver's problem over a sequence. ``self.kernels`` is what runs it: the compiled
+    `nrio.lsq.core`.
     """
 
     def __init__(
@@ -90,7 +83,6 @@ class FrameSolver:
         max_iters: int = 30,
         tol: float = 1e-8,
         step_tol: float = 1e-5,
-        backend: str = "auto",
         rotation: bool | None = None,
         side: float | None = None,
         mirror_threshold: float = MIRROR_THRESHOLD,
@@ -100,8 +92,7 @@ class FrameSolver:
         check_min_anchors(min_anchors)
         check_side(side)
         self.rotation = rotation_observable(tags_b, planar) if rotation is None else rotation
-        self.backend = resolve_backend(backend)
-        self.kernels = kernels(self.backend)
+        self.kernels = core
         self.setup = self.kernels.make_setup(
             anchors_w,
             tags_b,

@@ -25,7 +25,6 @@ from nrio.config import config_dir
 from nrio.data.folder import write_sequence
 from nrio.data.synthetic import ANCHORS_BOX, make_sequence
 from nrio.evaluation.metrics import frame_errors
-from nrio.lsq import core as lsq_core
 
 ONE_TAG = np.zeros((1, 3))
 
@@ -207,7 +206,6 @@ def test_training_needs():
         EKFCV().estimate(make_sequence(T=10))
 
 
-@pytest.mark.skipif(not lsq_core.AVAILABLE, reason="numba is not installed")
 def test_numba_loop_matches_numpy():
     seq = polled(make_sequence(T=80, noise=0.05, seed=10, tags=ONE_TAG))
     a = config_filter(backend="numpy").estimate(seq)

@@ -1,5 +1,5 @@
 """The compiled least-squares core (numba) takes the iterates of the same kernels run by the
-interpreter (FrameSolver's "numpy" backend)."""
+interpreter (the ``interpreted_core`` fixture)."""
 
 from __future__ import annotations
 
@@ -13,11 +13,8 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from nrio.lsq import core
-from nrio.lsq.core import BACKEND_ENV
 from nrio.lsq.frame import FrameSolver
 from nrio.lsq.uls import STATUS_DEGENERATE, STATUS_OK, STATUS_TOO_FEW
-
-needs_numba = pytest.mark.skipif(not core.AVAILABLE, reason="numba is not installed")
 
 # 8 anchors x 3 tags, an indoor-like room; 9 anchors x 4 tags at about one height along a
 # tunnel (nearly coplanar: the mirror image of a pose across their plane fits as well)
@@ -71,14 +68,18 @@ def _frames(name: str, planar: bool, K: int, seed: int, drop: float = 0.15):
     return gt, ranges, mask, init
 
 
-def _solvers(name: str, planar: bool, **kw):
+def _pair(interpreted, anchors, tags, **kw):
+    """Two solvers of one problem: the interpreted kernels' and the compiled ones'."""
+    ref, fast = FrameSolver(anchors, tags, **kw), FrameSolver(anchors, tags, **kw)
+    ref.kernels = interpreted
+    return ref, fast
+
+
+def _solvers(interpreted, name: str, planar: bool, **kw):
     anchors, tags = GEOMETRIES[name]
     kw = {"residual": "squared", "robust": None, "robust_scale": 0.1, "max_dop": 100.0, **kw}
     height = 1.0 if planar else None
-    return tuple(
-        FrameSolver(anchors, tags, planar=planar, height=height, backend=b, **kw)
-        for b in ("numpy", "numba")
-    )
+    return _pair(interpreted, anchors, tags, planar=planar, height=height, **kw)
 
 
 def _same_pose(a, b, atol=1e-8):
@@ -113,15 +114,14 @@ def _assert_same(ref, frame, res_np, res_nb, atol=1e-8):
         return 1
 
 
-@needs_numba
 @pytest.mark.parametrize("robust", [None, "huber", "cauchy"])
 @pytest.mark.parametrize("residual", ["squared", "range"])
 @pytest.mark.parametrize("planar", [True, False], ids=["planar", "6dof"])
 @pytest.mark.parametrize("name", ["room", "tunnel"])
-def test_numba_solve_matches_numpy(name, planar, residual, robust):
+def test_numba_solve_matches_numpy(name, planar, residual, robust, interpreted_core):
     gt, ranges, mask, init = _frames(name, planar, K=25, seed=2 * len(name) + planar)
-    ref, fast = _solvers(name, planar, residual=residual, robust=robust)
-    assert (ref.backend, fast.backend) == ("numpy", "numba")
+    ref, fast = _solvers(interpreted_core, name, planar, residual=residual, robust=robust)
+    assert ref.kernels is not fast.kernels and fast.kernels is core
     statuses, ties = [], 0
     for k in range(len(gt)):
         frame = ranges[k], mask[k]
@@ -136,10 +136,9 @@ def test_numba_solve_matches_numpy(name, planar, residual, robust):
     assert ties <= 2
 
 
-@needs_numba
 @pytest.mark.parametrize("planar", [True, False], ids=["planar", "6dof"])
 @pytest.mark.parametrize(("residual", "robust"), [("squared", None), ("range", "huber")])
-def test_every_iterate_matches(planar, residual, robust):
+def test_every_iterate_matches(planar, residual, robust, interpreted_core):
     """The loop cut after 1, 2, ... iterations: the same state after each (same damping,
     acceptance and stopping decisions, not only the same optimum). A tie at rounding level
     (`_assert_same`) can only come once converged; the two paths then part by that last step."""
@@ -147,7 +146,9 @@ def test_every_iterate_matches(planar, residual, robust):
     init[:, :3] += 1.0  # a few more iterations
     for k in range(len(gt)):
         for iters in range(1, 13):
-            ref, fast = _solvers("room", planar, residual=residual, robust=robust, max_iters=iters)
+            ref, fast = _solvers(
+                interpreted_core, "room", planar, residual=residual, robust=robust, max_iters=iters
+            )
             frame = ranges[k], mask[k]
             res = ref.solve(*frame, init[k]), fast.solve(*frame, init[k])
             if _assert_same(ref, frame, *res):
@@ -155,23 +156,21 @@ def test_every_iterate_matches(planar, residual, robust):
                 break
 
 
-@needs_numba
 @pytest.mark.parametrize("planar", [True, False], ids=["planar", "6dof"])
-def test_too_few_ranges(planar):
+def test_too_few_ranges(planar, interpreted_core):
     gt, ranges, mask, init = _frames("room", planar, K=1, seed=3, drop=0.0)
     dof = 3 if planar else 6
     few = np.zeros_like(mask[0])
     few.reshape(-1)[: dof - 1] = True
-    for solver in _solvers("room", planar):
+    for solver in _solvers(interpreted_core, "room", planar):
         pose, status, n, dop = solver.solve(ranges[0], few, init[0])
         assert (status, n, dop) == (STATUS_TOO_FEW, dof - 1, np.inf)
         _same_pose(pose, init[0], 1e-12)
 
 
-@needs_numba
 @pytest.mark.parametrize("single_tag", [False, True], ids=["3tags", "1tag"])
 @pytest.mark.parametrize("planar", [True, False], ids=["planar", "6dof"])
-def test_collinear_anchors_are_degenerate_on_both(planar, single_tag):
+def test_collinear_anchors_are_degenerate_on_both(planar, single_tag, interpreted_core):
     """Anchors on one vertical line: the position around it is unobservable (from the lever
     arms of three tags barely: a huge dop; with one tag at the body origin not at all, nor
     the rotation: a singular matrix, dop inf)."""
@@ -187,10 +186,7 @@ def test_collinear_anchors_are_degenerate_on_both(planar, single_tag):
     init = np.concatenate([pos + [0.2, -0.1, 0.0 if planar else 0.1], quat])
     kw = {"residual": "range", "robust": None, "robust_scale": 0.1, "max_dop": 100.0}
     height = 1.0 if planar else None
-    ref, fast = (
-        FrameSolver(anchors, tags, planar=planar, height=height, backend=b, **kw)
-        for b in ("numpy", "numba")
-    )
+    ref, fast = _pair(interpreted_core, anchors, tags, planar=planar, height=height, **kw)
     res_np, res_nb = ref.solve(ranges, mask, init), fast.solve(ranges, mask, init)
     assert res_np[1] == res_nb[1] == STATUS_DEGENERATE
     if single_tag:
@@ -201,24 +197,22 @@ def test_collinear_anchors_are_degenerate_on_both(planar, single_tag):
         assert res_np[3] > 1e4
 
 
-@needs_numba
 @pytest.mark.parametrize("robust", [None, "cauchy"])
 @pytest.mark.parametrize("planar", [True, False], ids=["planar", "6dof"])
-def test_init_far_away(planar, robust):
+def test_init_far_away(planar, robust, interpreted_core):
     gt, ranges, mask, init = _frames("room", planar, K=6, seed=11)
     init[:, :2] += [40.0, -25.0]
     init[:, 3:] = Rotation.from_quat(init[:, 3:]).inv().as_quat()
-    ref, fast = _solvers("room", planar, robust=robust, residual="range")
+    ref, fast = _solvers(interpreted_core, "room", planar, robust=robust, residual="range")
     for k in range(len(gt)):
         frame = ranges[k], mask[k]
         _assert_same(ref, frame, ref.solve(*frame, init[k]), fast.solve(*frame, init[k]))
 
 
-@needs_numba
 @pytest.mark.parametrize("planar", [True, False], ids=["planar", "6dof"])
-def test_dop_matches_including_singular(planar):
+def test_dop_matches_including_singular(planar, interpreted_core):
     gt, ranges, mask, init = _frames("tunnel", planar, K=5, seed=2)
-    ref, fast = _solvers("tunnel", planar)
+    ref, fast = _solvers(interpreted_core, "tunnel", planar)
     for k in range(len(gt)):
         for wm in (
             mask[k].reshape(-1).astype(float),
@@ -234,57 +228,15 @@ def test_dop_matches_including_singular(planar):
                 assert dop == np.inf
 
 
-def test_numpy_backend_without_numba(monkeypatch):
-    monkeypatch.setattr(core, "AVAILABLE", False)
-    monkeypatch.delenv(BACKEND_ENV, raising=False)
-    gt, ranges, mask, init = _frames("room", False, K=1, seed=1)
-    kw = {"planar": False, "height": None, "residual": "squared", "robust": None}
-    kw |= {"robust_scale": 0.1, "max_dop": 100.0}
-    assert FrameSolver(ROOM, ROOM_TAGS, **kw).backend == "numpy"  # auto
-    solver = FrameSolver(ROOM, ROOM_TAGS, backend="numpy", **kw)
-    pose, status, _, _ = solver.solve(ranges[0], mask[0], init[0])
-    assert status == STATUS_OK and np.linalg.norm(pose[:3] - gt[0, :3]) < 0.2
-    with pytest.raises(ImportError, match="pip install numba"):
-        FrameSolver(ROOM, ROOM_TAGS, backend="numba", **kw)
-    monkeypatch.setenv(BACKEND_ENV, "numba")
-    with pytest.raises(ImportError, match="pip install numba"):
-        FrameSolver(ROOM, ROOM_TAGS, **kw)
-
-
-def test_backend_argument_and_environment(monkeypatch):
-    kw = {"planar": True, "height": 1.0, "residual": "range", "robust": None}
-    kw |= {"robust_scale": 0.1, "max_dop": 100.0}
-    monkeypatch.delenv(BACKEND_ENV, raising=False)
-    with pytest.raises(ValueError, match="'jax'"):
-        FrameSolver(ROOM, ROOM_TAGS, backend="jax", **kw)
-    auto = "numba" if core.AVAILABLE else "numpy"
-    assert FrameSolver(ROOM, ROOM_TAGS, **kw).backend == auto
-    monkeypatch.setenv(BACKEND_ENV, "numpy")
-    assert FrameSolver(ROOM, ROOM_TAGS, **kw).backend == "numpy"
-    assert FrameSolver(ROOM, ROOM_TAGS, backend="numpy", **kw).backend == "numpy"
-    monkeypatch.setenv(BACKEND_ENV, "auto")
-    assert FrameSolver(ROOM, ROOM_TAGS, **kw).backend == auto
-    monkeypatch.setenv(BACKEND_ENV, "fortran")
-    with pytest.raises(ValueError, match="'fortran'"):
-        FrameSolver(ROOM, ROOM_TAGS, **kw)
-    if core.AVAILABLE:
-        monkeypatch.setenv(BACKEND_ENV, "numba")
-        assert FrameSolver(ROOM, ROOM_TAGS, **kw).backend == "numba"
-        # an explicit backend wins over the environment
-        assert FrameSolver(ROOM, ROOM_TAGS, backend="numpy", **kw).backend == "numpy"
-
-
-@needs_numba
-def test_float32_inputs_take_the_float64_path():
+def test_float32_inputs_take_the_float64_path(interpreted_core):
     gt, ranges, mask, init = _frames("room", False, K=3, seed=4)
-    ref, fast = _solvers("room", False)
+    ref, fast = _solvers(interpreted_core, "room", False)
     for k in range(len(gt)):
         r32, i32 = ranges[k].astype(np.float32), init[k].astype(np.float32)
         frame = r32, mask[k]
         _assert_same(ref, frame, ref.solve(*frame, i32), fast.solve(*frame, i32))
 
 
-@needs_numba
 def test_import_without_a_writable_cache():
     """No cache locator (a read-only install without a user cache directory): the module
     warns and compiles without the cache instead of failing at import."""
@@ -300,33 +252,23 @@ def test_import_without_a_writable_cache():
     subprocess.run([sys.executable, "-c", code], check=True, env=env, timeout=300)
 
 
-def test_without_numba_installed():
-    """numba not importable at all: the module imports, "auto" runs numpy, "numba" raises."""
+def test_numba_disable_jit_runs_the_kernels_uncompiled():
+    """``NUMBA_DISABLE_JIT=1`` (numba's own switch, documented in `nrio.lsq.core`): the kernels
+    are the plain functions, and a frame is solved by them."""
     code = textwrap.dedent(
         """
-        import sys
-        sys.modules["numba"] = None  # import numba -> ImportError
         import numpy as np
         from nrio.lsq import core
         from nrio.lsq.frame import FrameSolver
-        assert not core.AVAILABLE
-        kw = dict(planar=True, height=1.0, residual="range", robust=None, robust_scale=0.1,
-                  max_dop=100.0)
+        assert not hasattr(core.solve_frame, "py_func")  # a plain function, not a dispatcher
         a = np.array([[0, 0, 0.5], [6, 0, 2.5], [6, 5, 0.3], [0, 5, 2.8]])
         t = np.array([[0.3, 0.0, 0.0], [-0.2, 0.2, 0.1]])
-        s = FrameSolver(a, t, **kw)
-        assert s.backend == "numpy"
+        s = FrameSolver(a, t, planar=True, height=1.0, residual="range")
         q = t + [2.0, 1.0, 1.0]  # at x, y = 2, 1, yaw 0
         d = np.linalg.norm(q[:, None] - a[None], axis=-1)
         pose, status, n, dop = s.solve(d, np.ones(d.shape, bool), np.r_[2.5, 1.5, 1, 0, 0, 0, 1])
         assert status == 0 and np.abs(pose[:2] - [2.0, 1.0]).max() < 1e-6, (pose, status)
-        try:
-            FrameSolver(a, t, backend="numba", **kw)
-        except ImportError as e:
-            assert "pip install numba" in str(e)
-        else:
-            raise AssertionError("no ImportError")
         """
     )
-    env = {k: v for k, v in os.environ.items() if k != BACKEND_ENV}
+    env = dict(os.environ, NUMBA_DISABLE_JIT="1")
     subprocess.run([sys.executable, "-c", code], check=True, env=env, timeout=300)

@@ -12,7 +12,6 @@ from scipy.spatial.transform import Rotation
 from nrio.baselines.uls import ULS, ULSCalib
 from nrio.data.synthetic import make_sequence
 from nrio.geometry.poses import quat_to_yaw, tag_positions_w
-from nrio.lsq import core
 from nrio.lsq.frame import FrameSolver
 from nrio.lsq.reference import solve_frame_scipy
 from nrio.lsq.uls import (
@@ -250,14 +249,13 @@ def test_uls_calib_requires_fit_and_ground_truth():
         ULSCalib().fit([no_gt])
 
 
-@pytest.mark.skipif(not core.AVAILABLE, reason="numba is not installed")
 @pytest.mark.parametrize("planar", [False, True])
-def test_compiled_batch_equals_the_interpreted_one(planar, monkeypatch):
+def test_compiled_batch_equals_the_interpreted_one(planar, monkeypatch, interpreted_core):
     seq = make_sequence(T=30, planar=planar, noise=0.05, seed=7)
     mask = seq.mask & (np.random.default_rng(0).random(seq.mask.shape) > 0.3)
     seq = dataclasses.replace(seq, mask=mask)
     a = _solve(seq, residual="squared")
-    monkeypatch.setenv(core.BACKEND_ENV, "numpy")
+    monkeypatch.setattr("nrio.lsq.frame.core", interpreted_core)  # what FrameSolver runs
     b = _solve(seq, residual="squared")
     np.testing.assert_allclose(a.poses.numpy(), b.poses.numpy(), atol=1e-6)
     np.testing.assert_allclose(a.cost.numpy(), b.cost.numpy(), rtol=1e-6, atol=1e-9)
@@ -279,21 +277,20 @@ def test_ranges_no_pose_explains_are_flagged_inconsistent():
 
 
 @pytest.mark.parametrize("planar", [False, True])
-@pytest.mark.parametrize("backend", ["numba", "numpy"])
-def test_newton_terms_complete_the_hessian_of_the_squared_cost(planar, backend):
+@pytest.mark.parametrize("compiled", [True, False], ids=["numba", "interpreted"])
+def test_newton_terms_complete_the_hessian_of_the_squared_cost(planar, compiled, interpreted_core):
     """J^T W J + the Newton terms equal half the finite-difference Hessian of the squared cost
     in the solver's own (right-perturbation) coordinates, away from the solution where the
     residuals are large; the compiled and interpreted kernels add the same terms."""
-    if backend == "numba" and not core.AVAILABLE:
-        pytest.skip("numba is not installed")
     seq = make_sequence(T=3, planar=planar, noise=0.3, seed=2)
     kw = {"residual": "squared", "robust": None, "robust_scale": 0.1, "max_dop": 100.0}
     solvers = [
-        FrameSolver(
-            seq.anchors_w, seq.tags_b, planar=planar, height=seq.meta.height, backend=b, **kw
-        )
-        for b in (backend, "numpy")
+        FrameSolver(seq.anchors_w, seq.tags_b, planar=planar, height=seq.meta.height, **kw)
+        for _ in range(2)
     ]
+    solvers[1].kernels = interpreted_core
+    if not compiled:
+        solvers[0].kernels = interpreted_core
     gt = seq.gt
     for k in range(len(gt)):
         start = gt[k].copy()
