@@ -29,7 +29,7 @@ from torch import Tensor, nn
 
 from nrio.geometry.nominal import points_n_to_w, points_w_to_n, rotations_w_to_n
 from nrio.geometry.rotations import level_with_gravity, rotvec_to_rotmat, yaw_of, yaw_rotmat
-from nrio.models.measurement import Measurement
+from nrio.models.measurement import Measurement, huber_weights, range_residuals
 
 ROTATION_CORRECTIONS = ("graph", "none", "ranging")
 CORRECTION_GAINS = ("full", "learned")
@@ -338,15 +338,10 @@ class PoseFilter(nn.Module):
         ``heading_gain * sum(w J r) / sum(w J^2)``, bounded by ``max_heading_step``. A frame
         whose lever arms see no yaw (sum w J^2 ~ 0) does not turn.
         """
-        arm_w = (R_w[:, None] @ x["tags_b"][..., None])[..., 0]  # [B,M,3]
-        diff = (arm_w + p_w[:, None])[:, :, None] - x["anchors_w"][:, None]  # [B,M,A,3]
-        pred = diff.norm(dim=-1).clamp_min(1e-6)
-        u = diff / pred[..., None]
+        arm_w, r, u = range_residuals(x, p_w, R_w, x["anchors_w"])
         d_arm = torch.stack([-arm_w[..., 1], arm_w[..., 0]], dim=-1)  # z x (R t), xy [B,M,2]
         J = (u[..., :2] * d_arm[:, :, None]).sum(-1)  # [B,M,A]
-        m = (x["mask"] & x["tag_valid"][..., None]).to(p_w.dtype)
-        r = (x["ranges"] - pred) * m
-        w = m * (self.heading_huber / r.abs().clamp_min(self.heading_huber))
+        w = huber_weights(x, r, self.heading_huber)
         info = (w * J * J).flatten(1).sum(-1)
         grad = (w * J * r).flatten(1).sum(-1)
         step = self.heading_gain * grad / info.clamp_min(1e-9)

@@ -146,7 +146,7 @@ class GraphMeasurement(nn.Module):
             body.append(_log_variance(prior_var, self.residual_scale))
         extra = None
         if self.prior_residual or self.prior_gn_step:
-            resid, u = self._prior_geometry(x, p_n, R_n, anchors_n)
+            _, resid, u = range_residuals(x, p_n, R_n, anchors_n)
         if self.prior_gn_step:
             var = (
                 prior_var if prior_var is not None else torch.full_like(p_n, self.gn_prior_sigma**2)
@@ -174,31 +174,38 @@ class GraphMeasurement(nn.Module):
         has = x["mask"].flatten(1).any(-1)[:, None]
         return Measurement(out[:, :3] * s, out[:, 3:6], variance, has)
 
-    @staticmethod
-    def _prior_geometry(
-        x: dict[str, Tensor], p_n: Tensor, R_n: Tensor, anchors_n: Tensor
-    ) -> tuple[Tensor, Tensor]:
-        """The range residuals [B,M,A] at the prior (0 where not measured) and the
-        anchor-to-tag unit vectors [B,M,A,3] (d range / d tag position), in N."""
-        tags_n = (R_n[:, None] @ x["tags_b"][..., None])[..., 0] + p_n[:, None]  # [B,M,3]
-        diff = tags_n[:, :, None] - anchors_n[:, None]  # [B,M,A,3]
-        pred = diff.norm(dim=-1).clamp_min(1e-6)  # [B,M,A]
-        return (x["ranges"] - pred) * x["mask"], diff / pred[..., None]
-
     def _gn_step(
         self, x: dict[str, Tensor], r: Tensor, u: Tensor, var: Tensor
     ) -> tuple[Tensor, Tensor]:
         """``prior_gn_step``: the position step [B,3] and its variance per axis [B,3], in N, of
         one Huber-weighted Gauss-Newton update of the prior (variance ``var`` [B,3]), from its
-        residuals ``r`` and unit vectors ``u`` (`_prior_geometry`)."""
-        m = (x["mask"] & x["tag_valid"][..., None]).to(r.dtype)
-        w = m * (self.gn_huber / r.abs().clamp_min(self.gn_huber)) / self.gn_range_sigma**2
+        residuals ``r`` and unit vectors ``u`` (`range_residuals`)."""
+        w = huber_weights(x, r, self.gn_huber) / self.gn_range_sigma**2
         u = u.flatten(1, 2)  # [B,MA,3]
         w = w.flatten(1)[..., None]
         H = (u * w).transpose(1, 2) @ u + torch.diag_embed(1.0 / var.clamp_min(1e-8))
         g = ((u * w) * r.flatten(1)[..., None]).sum(1)  # [B,3]
         H_inv = torch.linalg.inv(H)
         return (H_inv @ g[..., None])[..., 0], torch.diagonal(H_inv, dim1=-2, dim2=-1)
+
+
+def range_residuals(
+    x: dict[str, Tensor], p: Tensor, R: Tensor, anchors: Tensor
+) -> tuple[Tensor, Tensor, Tensor]:
+    """At the pose (``p`` [B,3], ``R`` [B,3,3]) with the anchors [B,A,3] in the same frame: the
+    tags' lever arms in that frame [B,M,3], the range residuals measured - predicted [B,M,A]
+    (0 where not measured) and the anchor-to-tag unit vectors [B,M,A,3] (d range / d tag)."""
+    arm = (R[:, None] @ x["tags_b"][..., None])[..., 0]  # [B,M,3]
+    diff = (arm + p[:, None])[:, :, None] - anchors[:, None]  # [B,M,A,3]
+    pred = diff.norm(dim=-1).clamp_min(1e-6)  # [B,M,A]
+    return arm, (x["ranges"] - pred) * x["mask"], diff / pred[..., None]
+
+
+def huber_weights(x: dict[str, Tensor], r: Tensor, huber: float) -> Tensor:
+    """[B,M,A] Huber weights of the residuals ``r`` at scale ``huber`` (m), 0 where a range is
+    not measured or its tag not valid."""
+    m = (x["mask"] & x["tag_valid"][..., None]).to(r.dtype)
+    return m * (huber / r.abs().clamp_min(huber))
 
 
 def _log_variance(var: Tensor, scale: float) -> Tensor:

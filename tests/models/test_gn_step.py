@@ -15,6 +15,7 @@ import torch
 
 from nrio.geometry.nominal import points_w_to_n, rotations_w_to_n
 from nrio.models.fusion import RangingOdometry
+from nrio.models.measurement import range_residuals
 from nrio.models.uwb_gat import UWBGraphNet
 from nrio.sim.generate import Simulator, load_scene_config
 from nrio.training.prepare import prepare_sequence
@@ -51,9 +52,7 @@ def _gn(model, prep, k, offset, sigma):
     R_n = rotations_w_to_n(prep["gt_R_w"][k : k + 1], Rn)
     anchors_n = points_w_to_n(x["anchors_w"], c[:, None], Rn[:, None])
     var = torch.full_like(p_n, sigma**2)
-    step, post = model.measurement._gn_step(
-        x, *model.measurement._prior_geometry(x, p_n, R_n, anchors_n), var
-    )
+    step, post = model.measurement._gn_step(x, *range_residuals(x, p_n, R_n, anchors_n)[1:], var)
     truth_n = points_w_to_n(prep["gt_p_w"][k : k + 1], c, Rn)
     return step, post, truth_n - p_n, var, x
 
@@ -76,7 +75,7 @@ def test_without_ranges_the_step_is_zero_and_the_variance_the_prior(exact):
     p_n = torch.zeros(1, 3, dtype=torch.float64)
     R_n = torch.eye(3, dtype=torch.float64)[None]
     step, post = model.measurement._gn_step(
-        x, *model.measurement._prior_geometry(x, p_n, R_n, x["anchors_w"]), var
+        x, *range_residuals(x, p_n, R_n, x["anchors_w"])[1:], var
     )
     assert (step == 0).all()
     torch.testing.assert_close(post, var)
