@@ -529,14 +529,6 @@ def frame_cost(S, d, wm, x, R):
 
 
 @_kernel
-def range_ssr(S, d, wm, x, R):
-    """Sum over the pairs of wm (||q - a|| - d)^2 at (x, R), m^2."""
-    P = S.dof
-    H, g, C = np.empty((P, P)), np.empty(P), np.empty((P, P))
-    return evaluate(S, d, wm, False, 0, False, x, R, H, g, C)
-
-
-@_kernel
 def _dop(S, H):
     """sqrt(tr(H^-1)) over the position; inf where the equilibrated H fails its Cholesky
     factorisation or has a pivot below 1e-5 (or the result is not finite)."""
@@ -564,16 +556,6 @@ def _dop(S, H):
         trace += col[i] * s[i] * s[i]
     value = math.sqrt(_max(trace, 0.0))
     return value if math.isfinite(value) else math.inf
-
-
-@_kernel
-def dop(S, wm, x, R):
-    """Position dilution of precision sqrt(tr((J^T W J)^-1)) of the range residual at (x, R),
-    W the weights ``wm`` [M*A]: the position RMSE per metre of range noise (inf if singular)."""
-    P = S.dof
-    H, g, C = np.empty((P, P)), np.empty(P), np.empty((P, P))
-    evaluate(S, np.zeros((len(S.tags), len(S.anchors))), wm, False, 0, False, x, R, H, g, C)
-    return _dop(S, H)
 
 
 # ---------------------------------------------------------------------------- the solver

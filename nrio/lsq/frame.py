@@ -40,6 +40,14 @@ def check_side(side) -> None:
         raise ValueError(f"side must be null, -1 or +1, not {side!r}")
 
 
+def operands(ranges, mask) -> tuple[np.ndarray, np.ndarray]:
+    """The kernels' operands of frames [..., M, A]: the ranges d (0 where not valid: masked
+    out, not finite or not positive) and the mask wm [..., M*A], both float64."""
+    ranges = np.asarray(ranges, dtype=np.float64)  # float64 before squaring
+    mask = np.asarray(mask, dtype=bool) & np.isfinite(ranges) & (ranges > 0)
+    return np.where(mask, ranges, 0.0), mask.reshape(*mask.shape[:-2], -1).astype(np.float64)
+
+
 def rotation_observable(tags_b, planar: bool, tol: float | None = None) -> bool:
     """Whether ranges from the tags ``tags_b`` [M, 3] (lever arms in B) can fix the rotation.
 
@@ -117,17 +125,10 @@ class FrameSolver:
         self.dof = self.setup.dof
         self.mirrored = self.setup.mirrored  # coplanar anchors, 6-DoF: `solve_uls` tests both
 
-    @staticmethod
-    def _frame(ranges, mask):
-        """The kernels' operands: ranges d [M,A] (0 where not valid) and the mask wm [M*A]."""
-        ranges = np.asarray(ranges, dtype=np.float64)  # float64 before squaring
-        mask = np.asarray(mask, dtype=bool) & np.isfinite(ranges) & (ranges > 0)
-        return np.where(mask, ranges, 0.0), mask.reshape(-1).astype(np.float64)
-
     def solve(self, ranges: np.ndarray, mask: np.ndarray, init: np.ndarray):
         """One frame from the pose ``init`` [7]: ranges, mask [M, A] -> (pose [7], status,
         valid ranges, dop); too few ranges: ``init``, STATUS_TOO_FEW, n, inf."""
-        d, wm = self._frame(ranges, mask)
+        d, wm = operands(ranges, mask)
         pose = np.empty(7)
         status, _, dop, _ = self.kernels.refine(self.setup, d, wm, operand(init), pose)
         return pose, int(status), int(wm.sum()), float(dop)
@@ -135,32 +136,8 @@ class FrameSolver:
     def solve_uls(self, ranges: np.ndarray, mask: np.ndarray, init: np.ndarray | None = None):
         """One frame as `solve_poses` solves it (from the linear start unless ``init`` [7] is
         given and finite; the mirror test) -> (pose [7], status, valid ranges, dop)."""
-        d, wm = self._frame(ranges, mask)
+        d, wm = operands(ranges, mask)
         pose = np.empty(7)
         start = np.full(7, np.nan) if init is None else operand(init)
         status, _, dop, _ = self.kernels.solve_frame(self.setup, d, wm, start, pose)
         return pose, int(status), int(wm.sum()), float(dop)
-
-    # the quantities the solver reads, at a given pose or state
-    def to_state(self, pose: np.ndarray):
-        """The state (x [3], R [3,3]) of a pose [7] (planar: x = x, y, yaw; R unused)."""
-        x, R = np.empty(3), np.empty((3, 3))
-        self.kernels.pose_to_state(self.setup, operand(pose), x, R)
-        return x, R
-
-    def cost(self, pose: np.ndarray, ranges: np.ndarray, mask: np.ndarray) -> float:
-        """The objective, the sum over the valid ranges of rho(r), at ``pose``."""
-        return float(
-            self.kernels.frame_cost(self.setup, *self._frame(ranges, mask), *self.to_state(pose))
-        )
-
-    def range_ssr(self, pose: np.ndarray, ranges: np.ndarray, mask: np.ndarray) -> float:
-        """Sum over the valid ranges of the squared range residual ||q - a|| - d (m^2)."""
-        return float(
-            self.kernels.range_ssr(self.setup, *self._frame(ranges, mask), *self.to_state(pose))
-        )
-
-    def dop(self, st, wm: np.ndarray) -> float:
-        """sqrt(tr((J^T W J)^-1)) over the position of the range residual at the state ``st``,
-        W the weights ``wm`` [M*A] (inf if singular)."""
-        return float(self.kernels.dop(self.setup, operand(wm), *(operand(a) for a in st)))

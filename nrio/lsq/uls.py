@@ -15,7 +15,6 @@ Frames that cannot be solved are flagged in `LSResult.status`, never returned si
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -30,7 +29,7 @@ from nrio.lsq.core import (
     STATUS_TOO_FEW,
     operand,
 )
-from nrio.lsq.frame import FrameSolver
+from nrio.lsq.frame import FrameSolver, operands
 
 STATUS_NAMES = {
     STATUS_OK: "ok",
@@ -122,21 +121,17 @@ def solve_poses(
         mirror_tol: mirror solutions whose tags lie closer than this (m) are one solution.
         dtype: of the returned poses, cost and dop (the solve runs in float64).
     """
-    ranges = _numpy(ranges)
-    mask = _numpy(mask, bool) & np.isfinite(ranges) & (ranges > 0)
-    T, d = len(ranges), np.where(mask, ranges, 0.0)
+    d, wm = operands(_numpy(ranges), _numpy(mask, bool))
+    T = len(d)
     solver = FrameSolver(_numpy(anchors_w), _numpy(tags_b), **options)
     start = np.full((T, 7), np.nan) if init is None else operand(_numpy(init)).reshape(T, 7)
     poses, cost, dop = np.empty((T, 7)), np.empty(T), np.empty(T)
     status, iters = np.empty(T, dtype=np.int8), np.zeros(T, dtype=np.int64)
-    mask = mask.reshape(T, math.prod(mask.shape[1:]))
-    solver.kernels.solve_frames(
-        solver.setup, d, mask.astype(np.float64), start, poses, status, cost, dop, iters
-    )
+    solver.kernels.solve_frames(solver.setup, d, wm, start, poses, status, cost, dop, iters)
     return LSResult(
         torch.from_numpy(poses).to(dtype),
         torch.from_numpy(status),
-        torch.from_numpy(mask.sum(-1)),
+        torch.from_numpy(wm.sum(-1).astype(np.int64)),
         torch.from_numpy(cost).to(dtype),
         torch.from_numpy(dop).to(dtype),
         int(iters.max(initial=0)),

@@ -13,7 +13,8 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from nrio.lsq import core
-from nrio.lsq.frame import FrameSolver
+from nrio.lsq.core import operand
+from nrio.lsq.frame import FrameSolver, operands
 from nrio.lsq.uls import STATUS_DEGENERATE, STATUS_OK, STATUS_TOO_FEW
 
 # 8 anchors x 3 tags, an indoor-like room; 9 anchors x 4 tags at about one height along a
@@ -87,9 +88,37 @@ def _same_pose(a, b, atol=1e-8):
     assert abs(abs(float(a[3:] @ b[3:])) - 1.0) < atol  # q and -q are one rotation
 
 
+def _state(solver, pose):
+    """The kernels' state (x, R) of a pose [7]."""
+    x, R = np.empty(3), np.empty((3, 3))
+    solver.kernels.pose_to_state(solver.setup, operand(pose), x, R)
+    return x, R
+
+
+def _evaluate(solver, x, R, d, wm, squared, robust):
+    """The kernels' cost at the state (x, R) and the normal matrix J^T W J."""
+    P = solver.dof
+    H, g, C = np.empty((P, P)), np.empty(P), np.empty((P, P))
+    cost = solver.kernels.evaluate(solver.setup, d, wm, squared, robust, False, x, R, H, g, C)
+    return cost, H
+
+
 def _cost(solver, pose, ranges, mask):
     """The solver's objective, sum over the valid pairs of rho(r), at ``pose``."""
-    return solver.cost(pose, ranges, mask)
+    S = solver.setup
+    return _evaluate(solver, *_state(solver, pose), *operands(ranges, mask), S.squared, S.robust)[0]
+
+
+def _range_ssr(solver, pose, ranges, mask):
+    """Sum over the valid pairs of the squared range residual ||q - a|| - d at ``pose``."""
+    return _evaluate(solver, *_state(solver, pose), *operands(ranges, mask), False, 0)[0]
+
+
+def _dop(solver, st, wm):
+    """The solver's dilution of precision at the state ``st`` for the weights ``wm``."""
+    d = np.zeros((len(solver.tags), len(solver.anchors)))
+    H = _evaluate(solver, *st, d, wm, False, 0)[1]
+    return solver.kernels._dop(solver.setup, H)
 
 
 def _assert_same(ref, frame, res_np, res_nb, atol=1e-8):
@@ -129,8 +158,8 @@ def test_numba_solve_matches_numpy(name, planar, residual, robust, interpreted_c
         ties += _assert_same(ref, frame, res_np, fast.solve(*frame, init[k]))
         statuses.append(res_np[1])
         for pose in (res_np[0], gt[k]):  # the range residual of the mirror test
-            assert fast.range_ssr(pose, *frame) == pytest.approx(
-                ref.range_ssr(pose, *frame), rel=1e-12, abs=1e-15
+            assert _range_ssr(fast, pose, *frame) == pytest.approx(
+                _range_ssr(ref, pose, *frame), rel=1e-12, abs=1e-15
             )
     assert statuses.count(STATUS_OK) >= len(gt) // 2  # mostly well-posed frames
     assert ties <= 2
@@ -219,9 +248,9 @@ def test_dop_matches_including_singular(planar, interpreted_core):
             np.zeros(mask[k].size),  # nothing measured: singular
             np.eye(1, mask[k].size).ravel(),  # one range
         ):
-            st = ref.to_state(init[k])
-            dop = fast.dop(st, wm)
-            expected = ref.dop(st, wm)
+            st = _state(ref, init[k])
+            dop = _dop(fast, st, wm)
+            expected = _dop(ref, st, wm)
             if np.isfinite(expected):
                 assert dop == pytest.approx(expected, rel=1e-9)
             else:

@@ -306,7 +306,8 @@ def test_newton_terms_complete_the_hessian_of_the_squared_cost(planar, compiled,
             S, kern = solver.setup, solver.kernels
             d = np.where(seq.mask[k], seq.ranges[k], 0.0)
             wm = seq.mask[k].reshape(-1).astype(float)
-            x, R = solver.to_state(start)
+            x, R = np.empty(3), np.empty((3, 3))
+            kern.pose_to_state(S, start, x, R)
             P = solver.dof
             H, g, C = np.empty((P, P)), np.empty(P), np.empty((P, P))
             kern.evaluate(S, d, wm, True, 0, True, x, R, H, g, C)
