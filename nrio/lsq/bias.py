@@ -28,12 +28,10 @@ class PairBias:
     ``median`` / ``mean``: the median (mean) of each pair's errors against the surveyed anchor
     positions. ``installation``: each anchor's position offset from its survey (3 numbers per
     anchor id) and the pair biases, fitted jointly by Huber-weighted Gauss-Newton least squares
-    (`fit_installation`). A survey error of a few centimetres changes a range by the offset's
-    projection on the anchor-to-tag direction, which a constant per pair can only average over
-    the directions the training flights came from: outdoors (anchor_survey_sigma 0.03 m) the
-    pairs' mean errors differ by up to 0.08 m between the flights from +x and from -x, and far
-    outside the hull 0.05 m of differential range error moves a frame's height by about a metre
-    (docs/simulator.md). `corrected` moves the anchors and corrects the ranges.
+    (`fit_installation`): a survey error changes a range by the offset's projection on the
+    anchor-to-tag direction, which a constant per pair can only average over the directions the
+    training flights came from (docs/training.md, "Ranges corrected per tag-anchor pair").
+    `corrected` moves the anchors and corrects the ranges.
     """
 
     def __init__(self, estimator: str = "median", huber: float = 0.2, offset_prior: float = 0.1):

@@ -43,8 +43,8 @@ class InertialNet(nn.Module):
     gyro_correction: let the delta head correct the integrated gyro increment too (the
         paper's IR regresses the whole pose delta). False: the rotation increment is the
         strapdown one alone (the step's rate samples integrated), which drifts by the gyro
-        bias only; the learned correction was measured to turn the heading by 0.3-0.5 deg/s
-        on the tunnel's val flights (docs/results/log/heading.md).
+        bias only (how much the learned correction turns the heading:
+        docs/results/log/heading.md).
     """
 
     def __init__(

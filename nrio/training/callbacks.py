@@ -40,13 +40,10 @@ class DivergenceStop(L.Callback):
     ``factor`` × its best value so far for ``patience`` validations in a row.
 
     An unrolled window can run away (the state's velocity and bias feeding back through the
-    steps): a tunnel IR-ULSG run (docs/results/log/training-setup.md) went
-    from 0.61 m val xyz error at epoch 2 to 5.7 m at epoch 6, 80.6 m at epoch 7 and 45 m at the
-    end, 18 epochs of 2 cores spent on nothing; with the defaults (10 ×, 3 validations) it
-    stops after epoch 9. The best checkpoint is kept either way (nrio-train evaluates it);
-    this only stops the waste, and says so in the log and in ``metrics.json``
-    (``<model>/train/diverged_epoch``, the 1-based epoch it stopped after). The five healthy
-    runs beside it rose to at most 1.7 × (xyz) and 4.6 × (xy) their best so far.
+    steps; the run that set the defaults: docs/results/log/training-setup.md). The best
+    checkpoint is kept either way (nrio-train evaluates it); this only stops the waste, and says
+    so in the log and in ``metrics.json`` (``<model>/train/diverged_epoch``, the 1-based epoch
+    it stopped after).
     """
 
     def __init__(self, monitor: str = "val/ape_xy_rmse", factor: float = 10.0, patience: int = 3):

@@ -25,7 +25,7 @@ def run_online(
     """Estimate every step of one prepared sequence; returns poses [T, 7] and valid [T].
 
     Batch-1 steps are latency-bound: the pass runs on one thread (extra threads only add
-    synchronisation; measured 40x slower scatter_add with 2 threads on a busy 2-core machine).
+    synchronisation).
     """
     return run_online_many(model, [prep])[0]
 
