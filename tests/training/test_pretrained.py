@@ -54,3 +54,24 @@ def test_the_localizer_from_pretrained_streams_the_indoor_track():
     assert loc.valid
     err = np.linalg.norm(np.array(poses)[100:, :2] - gt[100:n, :2], axis=1)
     assert np.sqrt((err**2).mean()) < 0.1
+
+
+def test_strip_checkpoint_keeps_the_weights_and_config_alone(tmp_path):
+    """How the shipped checkpoints are made from a training run's: the optimizer and callback
+    states go, the model loads as before."""
+    import torch
+
+    from nrio.training.checkpoint_io import load_checkpoint, strip_checkpoint
+
+    shipped = load_checkpoint(checkpoint_path("pretrained:indoor_ug"))
+    full = dict(shipped, optimizer_states=[{"state": {0: torch.zeros(10_000)}}], epoch=9)
+    full["callbacks"] = {"ModelCheckpoint": {"best_model_score": torch.tensor(0.03)}}
+    torch.save(full, tmp_path / "best.ckpt")
+    out = strip_checkpoint(tmp_path / "best.ckpt", tmp_path / "shipped" / "indoor_ug.ckpt")
+    assert set(load_checkpoint(out)) == {"state_dict", "nrio"}
+    assert out.stat().st_size < (tmp_path / "best.ckpt").stat().st_size
+    model, info = load_model(out)
+    reference, _ = load_model("pretrained:indoor_ug")
+    assert info == shipped["nrio"]
+    for key, value in reference.state_dict().items():
+        assert torch.equal(model.state_dict()[key], value), key
