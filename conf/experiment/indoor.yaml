@@ -10,6 +10,10 @@ windows:
   val_window: 500   # 5 s validation windows: close to the online test, still batched
 trainer:
   max_epochs: 10
+# Every range the models read (their ULS prior too) minus a constant bias per tag-anchor pair
+# fitted on the train tracks against ground truth (docs/training.md; why:
+# docs/results/log/indoor-ulsg.md). The Localizer needs the tag and anchor ids to apply it.
+range_bias: mean
 module:
   # Start windows with heading errors so that the model learns to fix them (why 30 degrees:
   # docs/results/log/heading.md; measured with bench/recovery.py).

@@ -72,7 +72,7 @@ def test_recipe_paper_is_the_papers_design(experiment, model):
 @pytest.mark.parametrize(
     "experiment, rotation, gain, bias, gn_step, height_prior, ema, compiled",
     [
-        ("indoor", "graph", "full", None, False, False, None, False),
+        ("indoor", "graph", "full", "mean", False, False, None, False),
         ("outdoor", "ranging", "learned", "installation", True, True, None, True),
         ("tunnel", "ranging", "full", None, True, False, 0.98, False),
         ("rover", "graph", "full", "mean", False, False, None, False),

@@ -35,6 +35,7 @@ def _train_overrides(root: Path) -> list[str]:
         "model.inertial.channels=8",
         "debug=smoke",
         "baselines={}",
+        "range_bias=null",  # raw ranges here; with pair biases: tests/training/test_range_bias.py
     ]
 
 
