@@ -203,12 +203,6 @@ def _min(a, b):
 
 
 @_kernel
-def _identity_into(R):
-    R[:, :] = 0.0
-    R[0, 0], R[1, 1], R[2, 2] = 1.0, 1.0, 1.0
-
-
-@_kernel
 def _rotvec_into(x, y, z, out):
     """Rodrigues' formula, R = I + a [w]x + b [w]x^2, for w = (x, y, z) into ``out`` [3,3]."""
     th2 = x * x + y * y + z * z
@@ -329,7 +323,10 @@ def _add_jt_s_j(Jq, Sm, P, out):
 def _tag(S, x, R, m, q, Jq):
     """Tag m's position q [3] in W at the state (x, R) and dq/dx [3,P]."""
     t = S.tags[m]
-    Jq[:, :] = 0.0
+    P = S.dof
+    for i in range(3):
+        for j in range(P):
+            Jq[i, j] = 0.0
     Jq[0, 0] = 1.0
     Jq[1, 1] = 1.0
     if S.planar:
@@ -361,8 +358,11 @@ def _tags_w(S, x, R, out):
 @_kernel
 def step(S, x, R, dx, xc, Rc):
     """The state (x, R) moved by the update dx [P] into (xc, Rc)."""
-    xc[:] = x
-    Rc[:, :] = R
+    for i in range(3):
+        xc[i] = x[i]
+    for i in range(3):
+        for j in range(3):
+            Rc[i, j] = R[i, j]
     n_pos = 2 if S.planar else 3
     for i in range(n_pos):
         xc[i] += dx[i]
@@ -382,7 +382,9 @@ def step(S, x, R, dx, xc, Rc):
 def pose_to_state(S, pose, x, R):
     """A pose [7] (x y z qx qy qz qw) as the state (x, R), in place; False unless the parts
     of the pose that the state reads are finite."""
-    _identity_into(R)
+    for i in range(3):
+        for j in range(3):
+            R[i, j] = 1.0 if i == j else 0.0
     if S.planar:
         qx, qy, qz, qw = pose[3], pose[4], pose[5], pose[6]
         x[0], x[1] = pose[0], pose[1]
@@ -391,8 +393,12 @@ def pose_to_state(S, pose, x, R):
     finite = True
     for i in range(7):
         finite = finite and math.isfinite(pose[i])
-    x[:] = pose[:3]
-    R[:, :] = quat_to_matrix(pose[3:7])
+    for i in range(3):
+        x[i] = pose[i]
+    Rq = quat_to_matrix(pose[3:7])
+    for i in range(3):
+        for j in range(3):
+            R[i, j] = Rq[i, j]
     return finite
 
 
@@ -404,7 +410,11 @@ def _state_to_pose(S, x, R, out):
         out[0], out[1], out[2] = x[0], x[1], S.height
         out[3], out[4], out[5], out[6] = 0.0, 0.0, math.sin(h), math.cos(h)
         return
-    out[:3], out[3:] = x, matrix_to_quat(R)
+    q = matrix_to_quat(R)
+    for i in range(3):
+        out[i] = x[i]
+    for i in range(4):
+        out[3 + i] = q[i]
 
 
 @_kernel
@@ -416,7 +426,11 @@ def evaluate(S, d, wm, squared, robust, newton, x, R, H, g, C):
     half the cost adds to H. d [M,A] ranges (0 where unmeasured), wm [M*A] the mask (0 / 1)."""
     M, A = d.shape
     P = S.dof
-    H[:, :], g[:], C[:, :] = 0.0, 0.0, 0.0
+    for i in range(P):
+        g[i] = 0.0
+        for j in range(P):
+            H[i, j] = 0.0
+            C[i, j] = 0.0
     q = np.empty(3)
     Jq = np.empty((3, P))
     Sm = np.empty((3, 3))
@@ -431,7 +445,11 @@ def evaluate(S, d, wm, squared, robust, newton, x, R, H, g, C):
     for m in range(M):
         t = S.tags[m]
         _tag(S, x, R, m, q, Jq)
-        b[:], gq[:], Sm[:, :] = 0.0, 0.0, 0.0
+        for i in range(3):
+            b[i] = 0.0
+            gq[i] = 0.0
+            for j in range(3):
+                Sm[i, j] = 0.0
         s2 = 0.0
         for a in range(A):
             wk = wm[m * A + a]
@@ -556,18 +574,25 @@ def _levenberg_marquardt(S, d, wm, x, R):
     it = 0
     while it < S.max_iters:
         it += 1
-        Am[:, :], Hl[:, :] = H, H
         for i in range(P):
+            for j in range(P):
+                Am[i, j] = H[i, j]
+                Hl[i, j] = H[i, j]
             Am[i, i] += lam * _max(H[i, i], 1e-12) + 1e-12
         factored = False
         if newton:  # Newton where its damped Hessian is positive definite
-            np.add(Am, C, ApC)
+            for i in range(P):
+                for j in range(P):
+                    ApC[i, j] = Am[i, j] + C[i, j]
             factored = _cholesky(ApC, L)
             if factored:
-                Hl += C
+                for i in range(P):
+                    for j in range(P):
+                        Hl[i, j] += C[i, j]
         if not (factored or _cholesky(Am, L)):
             break
-        np.negative(g, rhs)
+        for i in range(P):
+            rhs[i] = -g[i]
         _cho_solve(L, rhs, dx)
         step(S, x, R, dx, xc, Rc)
         cost2 = evaluate(S, d, wm, S.squared, S.robust, newton, xc, Rc, H2, g2, C2)
@@ -585,7 +610,10 @@ def _levenberg_marquardt(S, d, wm, x, R):
         if better:
             rel = (cost - cost2) / _max(cost, 1e-30)
             gain = _min((cost - cost2) / _max(predicted, 1e-300), 10.0)
-            x[:], R[:, :] = xc, Rc
+            for i in range(3):
+                x[i] = xc[i]
+                for j in range(3):
+                    R[i, j] = Rc[i, j]
             cost = cost2
             H, H2 = H2, H
             g, g2 = g2, g
@@ -730,9 +758,12 @@ def _linear_start(S, d, wm, side, x, R):
     located = 0.0
     for m in range(M):
         located += w[m]
-    _identity_into(R)
+    for i in range(3):
+        for j in range(3):
+            R[i, j] = 1.0 if i == j else 0.0
     if located == 0:
-        x[:] = S.centroid
+        for i in range(3):
+            x[i] = S.centroid[i]
         if S.planar:
             x[2] = 0.0
         return
@@ -807,7 +838,8 @@ def _mirror_start(S, x, R, xm, Rm):
     h = (x[0] - c[0]) * n[0] + (x[1] - c[1]) * n[1] + (x[2] - c[2]) * n[2]
     for i in range(3):
         xm[i] = x[i] - 2 * h * n[i]
-    Rm[:, :] = R
+        for j in range(3):
+            Rm[i, j] = R[i, j]
     if M >= 3 and S.rotation:
         _rigid_fit(S.tags, q, np.ones(M), Rm, xm)
 
