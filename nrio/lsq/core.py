@@ -77,6 +77,10 @@ def jit(fn):
 
 
 def _kernel(fn):
+    """A kernel: compiled (`jit`), or left as it is in an interpreted copy of this module.
+
+    Kernels copy and fill their small arrays element by element: numba's slice assignments
+    (``R[:, :] = Rc``) of 3 x 3 arrays cost 8-12 % of `solve_frames`' throughput here."""
     return jit(fn) if _COMPILED else fn
 
 
