@@ -31,7 +31,7 @@ tags and anchors, in the order of ``tags_b`` / ``anchors_w``, to look its biases
 ``range_bias=installation`` the surveyed ``anchors_w`` are moved by the offsets the training
 fitted.
 
-The one-frame ULS is `nrio.lsq.frame.FrameSolver.solve_uls`: the least-squares problem of
+The one-frame ULS is `nrio.lsq.uls.FrameSolver.solve_uls`: the least-squares problem of
 `solve_poses` on the one frame, without tensors in or out.
 """
 
@@ -50,7 +50,7 @@ from nrio.data.steps import check_options as check_step_options
 from nrio.geometry.nominal import NominalFrameTracker
 from nrio.lsq.bias import PairBias
 from nrio.lsq.core import STATUS_OK, matrix_to_quat, quat_to_matrix
-from nrio.lsq.frame import FrameSolver
+from nrio.lsq.uls import FrameSolver
 from nrio.models.fusion import RangingOdometry
 from nrio.training.checkpoint_io import CHECKPOINT_KEY
 from nrio.training.online import online_step

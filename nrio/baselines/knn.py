@@ -20,7 +20,7 @@ previous estimate. Steps k+1, ... are never read. The first step (and any step a
 more than ``reinit_after`` seconds without a valid estimate) starts from the plain ULS-calib
 solution of that step, which is then refined with the bias looked up at it.
 
-The per-step solve is `nrio.lsq.frame.FrameSolver`, the one-frame counterpart of
+The per-step solve is `nrio.lsq.uls.FrameSolver`, the one-frame counterpart of
 `nrio.lsq.uls.solve_poses` (about 0.5 ms per step, look-up included, on the indoor data).
 """
 
@@ -38,8 +38,7 @@ from nrio.data.sequence import Sequence
 from nrio.data.trajectory import Trajectory
 from nrio.geometry.poses import quat_to_yaw
 from nrio.lsq.bias import range_errors
-from nrio.lsq.frame import FrameSolver
-from nrio.lsq.uls import STATUS_OK, STATUS_TOO_FEW, solve_poses
+from nrio.lsq.uls import STATUS_OK, STATUS_TOO_FEW, FrameSolver, solve_poses
 
 WEIGHTS = ("uniform", "distance")
 
@@ -264,7 +263,7 @@ class ULSKnn(ULSCalib):
         dop = np.full(T, np.inf)
         prev, prev_t = None, -math.inf  # the last valid estimate and its time
         for k in range(T):
-            if num_ranges[k] < solver.dof:
+            if num_ranges[k] < solver.setup.dof:
                 status[k] = STATUS_TOO_FEW
                 poses[k] = prev if prev is not None else self._bootstrap(seq, mask, k, const)[0]
                 continue

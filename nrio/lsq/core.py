@@ -2,7 +2,7 @@
 
 Every range solver of the package runs these functions: the batched ULS
 (`nrio.lsq.uls.solve_poses`, `solve_frames` over a sequence) and the one-frame solver
-(`nrio.lsq.frame.FrameSolver`: ULS-kNN, the Localizer's ULS prior). A frame is solved by
+(`nrio.lsq.uls.FrameSolver`: ULS-kNN, the Localizer's ULS prior). A frame is solved by
 Levenberg-Marquardt with analytic Jacobians, from a closed-form linear start or a given pose,
 and then judged (``STATUS_*``).
 
@@ -91,6 +91,18 @@ def operand(x) -> np.ndarray:
     return np.array(x, dtype=np.float64, order="C")
 
 
+# The options of `nrio.lsq.uls.SolverOptions` the kernels read as they are.
+OPTIONS = (
+    "robust_scale",  # in the residual's units
+    "max_iters",
+    "tol",  # converged: relative cost decrease below tol ...
+    "step_tol",  # ... or largest update below step_tol
+    "max_dop",
+    "max_residual",  # m, RMS range residual
+    "min_anchors",
+    "mirror_threshold",
+    "mirror_tol",
+)
 Setup = namedtuple(
     "Setup",
     [
@@ -102,13 +114,8 @@ Setup = namedtuple(
         "dof",  # unknowns: 6 / 3 (planar); position only 3 / 2
         "squared",  # residual: squared (else range)
         "robust",  # ROBUST_CODES
-        "scale",  # robust scale, in the residual's units
-        "max_iters",
-        "tol",  # converged: relative cost decrease below tol ...
-        "step_tol",  # ... or largest update below step_tol
-        "max_dop",
-        "max_residual",  # m, RMS range residual
-        "min_anchors",
+        "side",  # -1 / +1: the side of the anchors' plane the body is on; 0: unknown
+        *OPTIONS,
         "lin_rows",  # [A,n] rows of the linear system per tag (n = 4: 3-D, 3: q_z known / flat)
         "lin_b0",  # [M,A] its right-hand side less d^2
         "lin_mode",  # LIN_*
@@ -117,36 +124,15 @@ Setup = namedtuple(
         "axes",  # [3,3] ... its axes as columns, the third the plane's normal
         "centroid",  # [3] of the anchors: the start where no tag is located
         "mirrored",  # coplanar anchors, 6-DoF: solve the mirror image too
-        "side",  # -1 / +1: the side of the anchors' plane the body is on; 0: unknown
-        "mirror_threshold",
-        "mirror_tol",
     ],
 )
 
 
-def make_setup(
-    anchors_w,
-    tags_b,
-    *,
-    planar: bool,
-    height: float | None,
-    rotation: bool,
-    residual: str,
-    robust: str | None,
-    robust_scale: float,
-    max_iters: int,
-    tol: float,
-    step_tol: float,
-    max_dop: float,
-    max_residual: float,
-    min_anchors: int,
-    side: float | None = None,
-    mirror_threshold: float = MIRROR_THRESHOLD,
-    mirror_tol: float = MIRROR_TOL,
-) -> Setup:
-    """The kernels' description of a problem (options checked by the caller), with what the
-    linear start needs from the anchors precomputed: every array float64 and contiguous, every
-    scalar of one type, so that one compiled signature serves all problems."""
+def make_setup(anchors_w, tags_b, planar: bool, height: float | None, rotation: bool, options):
+    """The kernels' description of a problem: the anchors, the tags, the body's geometry,
+    whether to solve the rotation and the checked ``options`` (`nrio.lsq.uls.SolverOptions`),
+    with what the linear start needs from the anchors precomputed: every array float64 and
+    contiguous, every scalar of one type, so that one compiled signature serves all problems."""
     anchors, tags = operand(anchors_w).reshape(-1, 3), operand(tags_b).reshape(-1, 3)
     A, M = len(anchors), len(tags)
     ones = np.ones((A, 1))
@@ -171,15 +157,10 @@ def make_setup(
         height=float(height or 0.0),
         rotation=rotation,
         dof=int((3 if planar else 6) if rotation else (2 if planar else 3)),
-        squared=residual == "squared",
-        robust=int(ROBUST_CODES[robust]),
-        scale=float(robust_scale),
-        max_iters=int(max_iters),
-        tol=float(tol),
-        step_tol=float(step_tol),
-        max_dop=float(max_dop),
-        max_residual=float(max_residual),
-        min_anchors=int(min_anchors),
+        squared=options.residual == "squared",
+        robust=int(ROBUST_CODES[options.robust]),
+        side=float(options.side or 0.0),
+        **{name: getattr(options, name) for name in OPTIONS},
         lin_rows=operand(rows),
         lin_b0=operand(b0),
         lin_mode=int(mode),
@@ -188,9 +169,6 @@ def make_setup(
         axes=operand(axes),
         centroid=operand(anchors.mean(0) if A else np.zeros(3)),
         mirrored=bool(flat and not planar),
-        side=0.0 if side is None else float(side),
-        mirror_threshold=float(mirror_threshold),
-        mirror_tol=float(mirror_tol),
     )
 
 
@@ -473,12 +451,12 @@ def evaluate(S, d, wm, squared, robust, newton, x, R, H, g, C):
                     drdq[i] = diff[i] / dist
             w, rho = wk, r * r
             if robust != 0:  # IRLS weight and robust cost rho(r)
-                ar = abs(r) / S.scale
+                ar = abs(r) / S.robust_scale
                 if robust == 1:
                     if ar > 1.0:
-                        w, rho = wk / _max(ar, 1e-12), S.scale**2 * (2.0 * ar - 1.0)
+                        w, rho = wk / _max(ar, 1e-12), S.robust_scale**2 * (2.0 * ar - 1.0)
                 else:
-                    w, rho = wk / (1.0 + ar * ar), S.scale**2 * math.log1p(ar * ar)
+                    w, rho = wk / (1.0 + ar * ar), S.robust_scale**2 * math.log1p(ar * ar)
             cost += rho * wk
             for i in range(3):
                 wd = w * drdq[i]

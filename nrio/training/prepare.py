@@ -10,8 +10,7 @@ from torch import Tensor
 from nrio.data.sequence import Sequence
 from nrio.geometry.nominal import nominal_frames
 from nrio.lsq.bias import PairBias
-from nrio.lsq.frame import rotation_observable
-from nrio.lsq.uls import solve_sequence
+from nrio.lsq.uls import rotation_observable, solve_sequence
 
 STEP_KEYS = (
     "n_center",

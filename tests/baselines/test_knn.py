@@ -19,8 +19,7 @@ from nrio.data.folder import write_sequence
 from nrio.data.synthetic import make_sequence
 from nrio.evaluation.metrics import frame_errors
 from nrio.geometry.poses import quat_to_yaw, tag_positions_w, yaw_to_quat
-from nrio.lsq.frame import FrameSolver
-from nrio.lsq.uls import STATUS_DEGENERATE, STATUS_TOO_FEW, solve_poses
+from nrio.lsq.uls import STATUS_DEGENERATE, STATUS_TOO_FEW, FrameSolver, solve_poses
 
 
 def _on_track(seq, x, y, yaw, z=None, tilt=0.0, name=None):

@@ -14,8 +14,7 @@ from scipy.spatial.transform import Rotation
 
 from nrio.lsq import core
 from nrio.lsq.core import operand
-from nrio.lsq.frame import FrameSolver, operands
-from nrio.lsq.uls import STATUS_DEGENERATE, STATUS_OK, STATUS_TOO_FEW
+from nrio.lsq.uls import STATUS_DEGENERATE, STATUS_OK, STATUS_TOO_FEW, FrameSolver, operands
 
 # 8 anchors x 3 tags, an indoor-like room; 9 anchors x 4 tags at about one height along a
 # tunnel (nearly coplanar: the mirror image of a pose across their plane fits as well)
@@ -97,7 +96,7 @@ def _state(solver, pose):
 
 def _evaluate(solver, x, R, d, wm, squared, robust):
     """The kernels' cost at the state (x, R) and the normal matrix J^T W J."""
-    P = solver.dof
+    P = solver.setup.dof
     H, g, C = np.empty((P, P)), np.empty(P), np.empty((P, P))
     cost = solver.kernels.evaluate(solver.setup, d, wm, squared, robust, False, x, R, H, g, C)
     return cost, H
@@ -116,7 +115,7 @@ def _range_ssr(solver, pose, ranges, mask):
 
 def _dop(solver, st, wm):
     """The solver's dilution of precision at the state ``st`` for the weights ``wm``."""
-    d = np.zeros((len(solver.tags), len(solver.anchors)))
+    d = np.zeros((len(solver.setup.tags), len(solver.setup.anchors)))
     H = _evaluate(solver, *st, d, wm, False, 0)[1]
     return solver.kernels._dop(solver.setup, H)
 
@@ -288,7 +287,7 @@ def test_numba_disable_jit_runs_the_kernels_uncompiled():
         """
         import numpy as np
         from nrio.lsq import core
-        from nrio.lsq.frame import FrameSolver
+        from nrio.lsq.uls import FrameSolver
         assert not hasattr(core.solve_frame, "py_func")  # a plain function, not a dispatcher
         a = np.array([[0, 0, 0.5], [6, 0, 2.5], [6, 5, 0.3], [0, 5, 2.8]])
         t = np.array([[0.3, 0.0, 0.0], [-0.2, 0.2, 0.1]])

@@ -8,8 +8,7 @@ from nrio.baselines.knn import ULSKnn
 from nrio.baselines.uls import ULS, ULSCalib
 from nrio.data.synthetic import make_sequence
 from nrio.evaluation.runner import evaluate_method
-from nrio.lsq.frame import FrameSolver, rotation_observable
-from nrio.lsq.uls import solve_sequence
+from nrio.lsq.uls import FrameSolver, rotation_observable, solve_sequence
 
 ONE_TAG = np.zeros((1, 3))
 
@@ -62,7 +61,7 @@ def test_frame_solver_matches_batched_position_only(planar, residual):
         robust_scale=0.1,
         max_dop=100.0,
     )
-    assert solver.rotation is False and solver.dof == (2 if planar else 3)
+    assert solver.rotation is False and solver.setup.dof == (2 if planar else 3)
     init = np.array([0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0])
     for k in range(len(seq)):
         pose, status, _, _ = solver.solve(seq.ranges[k], seq.mask[k], init)

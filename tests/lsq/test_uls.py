@@ -12,12 +12,12 @@ from scipy.spatial.transform import Rotation
 from nrio.baselines.uls import ULS, ULSCalib
 from nrio.data.synthetic import make_sequence
 from nrio.geometry.poses import quat_to_yaw, tag_positions_w
-from nrio.lsq.frame import FrameSolver
 from nrio.lsq.reference import solve_frame_scipy
 from nrio.lsq.uls import (
     STATUS_DEGENERATE,
     STATUS_OK,
     STATUS_TOO_FEW,
+    FrameSolver,
     solve_poses,
     solve_sequence,
 )
@@ -201,6 +201,25 @@ def test_unknown_options_raise(kw):
         _solve(make_sequence(T=3), **kw)
 
 
+@pytest.mark.parametrize(
+    "kw, match",
+    [
+        ({"max_dop": "big"}, "max_dop must be a number"),
+        ({"max_iters": 2.5}, "max_iters must be an integer"),
+        ({"tol": True}, "tol must be a number"),
+        ({"side": 0}, "side must be"),
+    ],
+)
+def test_bad_option_values_name_the_option(kw, match):
+    with pytest.raises(ValueError, match=match):
+        _solve(make_sequence(T=3), **kw)
+
+
+def test_a_misspelt_option_is_refused_by_name():
+    with pytest.raises(TypeError, match="max_iter"):
+        _solve(make_sequence(T=3), max_iter=3)
+
+
 def test_planar_needs_height():
     seq = make_sequence(T=3, planar=True)
     with pytest.raises(ValueError, match="height"):
@@ -255,7 +274,7 @@ def test_compiled_batch_equals_the_interpreted_one(planar, monkeypatch, interpre
     mask = seq.mask & (np.random.default_rng(0).random(seq.mask.shape) > 0.3)
     seq = dataclasses.replace(seq, mask=mask)
     a = _solve(seq, residual="squared")
-    monkeypatch.setattr("nrio.lsq.frame.core", interpreted_core)  # what FrameSolver runs
+    monkeypatch.setattr("nrio.lsq.uls.core", interpreted_core)  # what FrameSolver runs
     b = _solve(seq, residual="squared")
     np.testing.assert_allclose(a.poses.numpy(), b.poses.numpy(), atol=1e-6)
     np.testing.assert_allclose(a.cost.numpy(), b.cost.numpy(), rtol=1e-6, atol=1e-9)
@@ -308,7 +327,7 @@ def test_newton_terms_complete_the_hessian_of_the_squared_cost(planar, compiled,
             wm = seq.mask[k].reshape(-1).astype(float)
             x, R = np.empty(3), np.empty((3, 3))
             kern.pose_to_state(S, start, x, R)
-            P = solver.dof
+            P = solver.setup.dof
             H, g, C = np.empty((P, P)), np.empty(P), np.empty((P, P))
             kern.evaluate(S, d, wm, True, 0, True, x, R, H, g, C)
             h = 1e-4

@@ -10,8 +10,7 @@ from torch_geometric.data import HeteroData
 
 from nrio.data.synthetic import make_sequence
 from nrio.graphs.builder import DenseGraphs, build_dense_graphs, build_graphs, build_padded_graphs
-from nrio.lsq.frame import FrameSolver
-from nrio.lsq.uls import STATUS_OK, solve_poses, solve_sequence
+from nrio.lsq.uls import STATUS_OK, FrameSolver, solve_poses, solve_sequence
 from nrio.models.uwb_gat import UWBGraphNet
 
 
@@ -205,7 +204,7 @@ def test_frame_uls_resolves_mirror_images_as_solve_poses(side, height):
     uls = {"residual": "squared", "side": side}
     res = solve_sequence(seq, **uls)
     frame = FrameSolver(seq.anchors_w, seq.tags_b, **uls)
-    assert frame.mirrored
+    assert frame.setup.mirrored
     for k in range(len(seq.t)):
         pose, status, _, _ = frame.solve_uls(np.where(seq.mask[k], seq.ranges[k], 0.0), seq.mask[k])
         ok = status == STATUS_OK
