@@ -26,7 +26,7 @@ recipe: full             # set by the recipe group (conf/recipe/): full | paper
 # What the variants with an IMU (ir_ug, ir_ulsg) alone read (conf/model/ir_ug.yaml): a sweep
 # over all four variants may set them (ir.rotation_correction=ranging); model.* still wins.
 ir:
-  rotation_correction: graph   # graph (the paper's) | none | ranging (filter.py)
+  rotation_correction: graph   # graph (the paper's) | ranging (filter.py)
   correction_gain: full        # full (the paper's) | learned (filter.py)
 threads: null            # torch intra-op threads (null: torch's default)
 ckpt_path: null          # resume: a checkpoint path, or "last"
@@ -62,7 +62,7 @@ augment:
   imu_bias: {accel_sigma: 0.05, gyro_sigma: 0.002}   # per-window IMU bias (IR variants only)
 evaluate:
   splits: [val, test]    # online passes after training (baselines: cfg.baselines)
-  rotation_correction: null  # IR variants: graph | none | ranging for these passes (null: as trained)
+  rotation_correction: null  # IR variants: graph | ranging for these passes (null: as trained)
 paths:
   run_dir: ${hydra:runtime.output_dir}
 

@@ -97,7 +97,7 @@ CHECKS: dict[str, dict[str, tuple]] = {
         "velocity_gain": ("in (0, 1)", lambda v: 0 < v < 1),
         "bias_gain": ("in (0, 1)", lambda v: 0 < v < 1),
         "graph_layout": _one_of("dense", "sparse", "padded"),
-        "rotation_correction": _one_of("graph", "none", "ranging"),
+        "rotation_correction": _one_of("graph", "ranging"),
         "correction_gain": _one_of("full", "learned"),
         "frame": _one_of("nominal", "world"),
     },

@@ -9,8 +9,8 @@ velocity_gain: 0.2   # initial gain of the velocity correction (learned; filter.
 bias_gain: 0.02      # initial gain of the accelerometer-bias correction (learned)
 max_speed: 20.0      # m/s, bound on the carried velocity
 max_accel_bias: 1.0  # m/s^2 per axis, bound on the carried accelerometer bias
-# The IR variants' orientation: graph (the paper's: the graph's rotation output), none, or
-# ranging; set for the IR variants alone by the top-level ir.rotation_correction (train.yaml)
+# The IR variants' orientation: graph (the paper's: the graph's rotation output) or ranging;
+# set for the IR variants alone by the top-level ir.rotation_correction (train.yaml)
 rotation_correction: ${oc.select:ir.rotation_correction,graph}
 # rotation_correction=ranging: each step turns the yaw by heading_gain x the Gauss-Newton yaw
 # step of the range residuals through the tags' lever arms (filter.py)

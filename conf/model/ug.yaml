@@ -21,5 +21,4 @@ graph_layout: dense    # dense | padded | sparse: how step graphs reach the GAT 
 # true: the start's height is fused with the train flights' heights (mean, std; fitted by
 # nrio-train, carried in the checkpoint; filter.py); a ULS height far out is metres off
 start_height_prior: false
-rotation_correction: graph  # graph | none | ranging (IR variants: the IR's gyro alone, or with a yaw
-                            # step from the tags' lever arms; filter.py)
+rotation_correction: graph  # graph | ranging (IR variants: a yaw step from the tags' lever arms; filter.py)

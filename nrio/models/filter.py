@@ -9,8 +9,8 @@ W), the IMU network's GRU state ``h``, and with the learned gain the prior posit
    (positions add, rotations compose) where there is one (`predict`);
 2. **updates** it with the graph network's `Measurement` (`update`): the translation applied
    whole (the paper's) or through a Kalman-like gain K = P / (P + S); the rotation applied
-   (``graph``, the paper's), ignored (``none``: the IMU's alone) or replaced by a damped yaw
-   step from the range residuals through the tags' lever arms (``ranging``); a planar body
+   (``graph``, the paper's) or replaced by a damped yaw step from the range residuals
+   through the tags' lever arms (``ranging``, IMU variants); a planar body
    kept level at its height; the velocity and bias corrected like an alpha-beta-gamma
    filter's by learned gains times the update's innovation.
 
@@ -31,7 +31,7 @@ from nrio.geometry.nominal import points_n_to_w, points_w_to_n, rotations_w_to_n
 from nrio.geometry.rotations import level_with_gravity, rotvec_to_rotmat, yaw_of, yaw_rotmat
 from nrio.models.measurement import Measurement, huber_weights, range_residuals
 
-ROTATION_CORRECTIONS = ("graph", "none", "ranging")
+ROTATION_CORRECTIONS = ("graph", "ranging")
 CORRECTION_GAINS = ("full", "learned")
 State = dict[str, Tensor]
 
@@ -69,11 +69,11 @@ class PoseFilter(nn.Module):
     start_height_prior: fuse the start's height with the train flights' heights (their mean
         and std, `set_start_height`, carried in the checkpoint): the inverse-variance mean of
         the start's z and theirs, and with ``learned`` P's z starts at the fused variance.
-    rotation_correction: ``graph`` (the paper's) applies the graph's rotation; ``none`` (IMU
-        variants) ignores it; ``ranging`` (IMU variants) ignores it and turns the yaw by
+    rotation_correction: ``graph`` (the paper's) applies the graph's rotation; ``ranging``
+        (IMU variants) ignores it and turns the yaw by
         ``heading_gain`` of the Gauss-Newton yaw step of the range residuals at the new
         position through the tags' lever arms (Huber-weighted at ``heading_huber``, at most
-        ``max_heading_step`` rad a step). Both may be switched on a trained model.
+        ``max_heading_step`` rad a step). It may be switched on a trained model.
     velocity_gain, bias_gain: initial gains (learned, per axis) of the velocity and
         accelerometer-bias corrections by the update's innovation (IMU variants).
     max_speed, max_accel_bias: bounds (m/s, m/s^2 per axis) on the carried velocity and bias.
@@ -150,7 +150,7 @@ class PoseFilter(nn.Module):
 
     @property
     def rotation_correction(self) -> str:
-        """``graph``, ``none`` or ``ranging``: what corrects the prior's orientation."""
+        """``graph`` or ``ranging``: what corrects the prior's orientation."""
         return self._rotation_correction
 
     @rotation_correction.setter
@@ -164,9 +164,9 @@ class PoseFilter(nn.Module):
             raise ValueError(
                 f"rotation_correction must be one of {ROTATION_CORRECTIONS}, not {value!r}"
             )
-        if value in ("none", "ranging") and not self.uses_imu:
+        if value == "ranging" and not self.uses_imu:
             raise ValueError(
-                f"rotation_correction={value!r} needs an IMU variant (ir_ug, ir_ulsg): without "
+                "rotation_correction='ranging' needs an IMU variant (ir_ug, ir_ulsg): without "
                 "the IR's gyro the orientation has nothing to carry it"
             )
 

@@ -39,12 +39,7 @@ class InertialNet(nn.Module):
     hidden: GRU hidden size (``gru_layers`` layers; the paper: 2).
     gravity: m/s^2, removed along W's z (W's z axis points up).
     accel_scale, gyro_scale, vel_scale: units (m/s^2, rad/s, m/s) of the network inputs.
-    delta_scale: metres per unit of the position-delta correction.
-    gyro_correction: let the delta head correct the integrated gyro increment too (the
-        paper's IR regresses the whole pose delta). False: the rotation increment is the
-        strapdown one alone (the step's rate samples integrated), which drifts by the gyro
-        bias only (how much the learned correction turns the heading:
-        docs/results/log/heading.md).
+    delta_scale: metres (radians) per unit of the pose-delta correction.
     """
 
     def __init__(
@@ -59,14 +54,12 @@ class InertialNet(nn.Module):
         gyro_scale: float = 1.0,
         vel_scale: float = 1.0,
         delta_scale: float = 0.05,
-        gyro_correction: bool = True,
     ):
         super().__init__()
         self.feat_dim, self.hidden, self.gru_layers = feat_dim, hidden, gru_layers
         self.gravity = float(gravity)
         self.accel_scale, self.gyro_scale = float(accel_scale), float(gyro_scale)
         self.vel_scale, self.delta_scale = float(vel_scale), float(delta_scale)
-        self.gyro_correction = bool(gyro_correction)
         pad = kernel // 2
         self.conv = nn.ModuleList(
             [
@@ -153,9 +146,7 @@ class InertialNet(nn.Module):
         out = out[:, 0]
         corr = self.delta_head(out)
         delta_p = dp_kin + corr[:, :3] * self.delta_scale
-        if self.gyro_correction:
-            dtheta = dtheta + corr[:, 3:] * self.delta_scale
-        delta_R = rotvec_to_rotmat(dtheta)
+        delta_R = rotvec_to_rotmat(dtheta + corr[:, 3:] * self.delta_scale)
         return {
             "delta_p": delta_p,
             "delta_R": delta_R,

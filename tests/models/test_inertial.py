@@ -161,39 +161,9 @@ def test_carried_velocity_and_bias_stay_bounded(flight):
     assert state["b"].abs().max() <= model.filter.max_accel_bias + 1e-12
 
 
-def test_rotation_correction_none_keeps_the_ir_orientation(flight):
-    """``rotation_correction="none"``: the graph still moves the position, the orientation is
-    the IR's prior (the previous orientation turned by the integrated gyro) alone."""
-    _, prep = flight
-    model = _ir_model(True).double()
-    torch.nn.init.normal_(model.measurement.net.head[-1].weight, std=0.1)
-    x = {k: prep[k][10:11] for k in model.step_inputs}
-    x.update({k: prep[k][None] for k in ("anchors_w", "tags_b", "tag_valid", "planar", "height")})
-    state = model.initial_state(prep["gt_p_w"][9:10], prep["gt_R_w"][9:10], prep["gt_v_w"][9:10])
-    _, with_graph = model.step(state, x)
-    model.rotation_correction = "none"
-    _, without = model.step(state, x)
-    ir = model.filter.inertial(
-        x["imu"],
-        x["imu_dt"],
-        x["imu_mask"],
-        state["R"],
-        state["v"],
-        x["step_dt"],
-        state["h"],
-        state["b"],
-    )
-    torch.testing.assert_close(without["R_w"], ir["delta_R"] @ state["R"])
-    assert not torch.allclose(with_graph["R_w"], without["R_w"])  # the graph does turn it
-    torch.testing.assert_close(without["p_w"], with_graph["p_w"])  # same position correction
-
-
 def test_rotation_correction_is_checked():
     with pytest.raises(ValueError, match="rotation_correction must be one of"):
-        _ir_model().rotation_correction = "yaw"
-    net = functools.partial(UWBGraphNet, hidden=16, heads=2, layers=2)
-    with pytest.raises(ValueError, match="needs an IMU variant"):
-        RangingOdometry(net, name="ug", rotation_correction="none")
+        _ir_model().rotation_correction = "none"
 
 
 def _frame_at_truth(prep, k, yaw_err_deg, model):
@@ -246,12 +216,12 @@ def test_ranging_yaw_step_is_bounded_robust_and_zero_without_ranges(flight):
 
 def test_ranging_heading_recovers_a_wrong_start_online(flight):
     """``rotation_correction="ranging"`` on the (noisy, simulated) flight from a 30 deg wrong
-    start: the yaw error after 5 s is a fraction of the start's, while with ``none`` the
-    gyro keeps it."""
+    start: the yaw error after 5 s is a fraction of the start's, while with ``graph`` (the
+    untrained graph's rotation output is zero) the gyro keeps it."""
     _, prep = flight
     model = _ir_model(True).double()  # untrained: the graph's last layer is small
     errors = {}
-    for mode in ("none", "ranging"):
+    for mode in ("graph", "ranging"):
         model.rotation_correction = mode
         model.filter.heading_gain = 0.1
         R0 = (
@@ -266,7 +236,7 @@ def test_ranging_heading_recovers_a_wrong_start_online(flight):
             state, _ = model.step(state, x)
         dyaw = yaw_of(state["R"] @ prep["gt_R_w"][99:100].transpose(-1, -2))
         errors[mode] = abs(math.degrees(dyaw.item()))
-    assert errors["none"] > 25.0
+    assert errors["graph"] > 25.0
     assert errors["ranging"] < 10.0, errors
 
 
@@ -277,25 +247,3 @@ def test_ranging_options_are_checked():
     ir = functools.partial(InertialNet, feat_dim=4, channels=8, hidden=16)
     with pytest.raises(ValueError, match="heading_gain must be in"):
         RangingOdometry(net, name="ir_ug", inertial=ir, heading_gain=0.0)
-
-
-def test_gyro_correction_off_is_the_strapdown_increment(flight):
-    """``gyro_correction=False``: however large the delta head's output, the rotation
-    increment is the integrated rate samples alone."""
-    _, prep = flight
-    ir = InertialNet(feat_dim=4, channels=8, hidden=16, gyro_correction=False).double()
-    torch.nn.init.normal_(ir.delta_head[-1].weight, std=10.0)
-    torch.nn.init.normal_(ir.delta_head[-1].bias, std=10.0)
-    k = slice(10, 11)
-    R = prep["gt_R_w"][k]
-    h = ir.initial_state(1, R)
-    args = [prep[key][k] for key in ("imu", "imu_dt", "imu_mask")]
-    args += [R, prep["gt_v_w"][k], prep["step_dt"][k], h]
-    out = ir(*args)
-    m = prep["imu_mask"][k].double()[..., None]
-    gyr_w = (R[:, None] @ prep["imu"][k][..., 3:, None])[..., 0] * m
-    dtheta = (gyr_w * (prep["imu_dt"][k] * m[..., 0])[..., None]).sum(1)
-    torch.testing.assert_close(out["delta_R"], roma.rotvec_to_rotmat(dtheta))
-    ir.gyro_correction = True
-    again = ir(*args)
-    assert not torch.allclose(again["delta_R"], out["delta_R"])

@@ -95,14 +95,10 @@ def test_recipe_full_reaches_every_variant(
 
 
 def test_the_command_line_wins_over_the_recipe_and_ir():
-    cfg = _compose(["experiment=outdoor", "model=ir_ulsg", "ir.rotation_correction=none"])
-    assert cfg.model.rotation_correction == "none"
-    assert (
-        _compose(["experiment=outdoor", "model=ug", "ir.rotation_correction=none"]).model[
-            "rotation_correction"
-        ]
-        == "graph"
-    )
+    cfg = _compose(["experiment=outdoor", "model=ir_ulsg", "ir.rotation_correction=graph"])
+    assert cfg.model.rotation_correction == "graph"  # outdoors the IR variants' is ranging
+    cfg = _compose(["experiment=indoor", "model=ug", "ir.rotation_correction=ranging"])
+    assert cfg.model.rotation_correction == "graph"  # ir.* is for the IR variants alone
     cfg = _compose(
         [
             "experiment=outdoor",

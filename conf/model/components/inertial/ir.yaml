@@ -11,5 +11,4 @@ gravity: 9.81       # m/s^2, removed along W's z
 accel_scale: 1.0    # m/s^2 per input unit
 gyro_scale: 1.0     # rad/s per input unit
 vel_scale: 1.0      # m/s per input unit
-delta_scale: 0.05   # m per unit of the network's correction of the kinematic delta
-gyro_correction: true  # the delta head also corrects the integrated gyro increment (false: strapdown)
+delta_scale: 0.05   # m (rad) per unit of the network's correction of the kinematic delta
