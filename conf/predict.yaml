@@ -7,7 +7,7 @@ defaults:
 ckpt: ???            # a checkpoint of nrio-train (checkpoints/best.ckpt), or pretrained:indoor_ug|indoor_ulsg
 splits: [test]       # which of data.train / data.val / data.test to run on
 threads: 1           # one step at a time is latency-bound: one thread is fastest
-rotation_correction: null  # IR variants: graph | ranging (null: as trained; filter.py)
+rotation_correction: null  # IR variants: graph | ranging (null: as trained; fusion.py)
 data:
   train: []
   val: []

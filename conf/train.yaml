@@ -26,8 +26,8 @@ recipe: full             # set by the recipe group (conf/recipe/): full | paper
 # What the variants with an IMU (ir_ug, ir_ulsg) alone read (conf/model/ir_ug.yaml): a sweep
 # over all four variants may set them (ir.rotation_correction=ranging); model.* still wins.
 ir:
-  rotation_correction: graph   # graph (the paper's) | ranging (filter.py)
-  correction_gain: full        # full (the paper's) | learned (filter.py)
+  rotation_correction: graph   # graph (the paper's) | ranging (fusion.py)
+  correction_gain: full        # full (the paper's) | learned (fusion.py)
 threads: null            # torch intra-op threads (null: torch's default)
 ckpt_path: null          # resume: a checkpoint path, or "last"
 windows:                 # the datamodule (datamodules.WindowDataModule)

@@ -129,7 +129,6 @@ def schema_from_signature(fn, name: str, skip: tuple[str, ...] = (), checks=None
 def section_schemas() -> dict[str, tuple[type, bool]]:
     """name -> (schema, unknown keys are errors), built from the constructors the keys feed."""
     from datamodules import WindowDataModule
-    from nrio.models.filter import PoseFilter
     from nrio.models.fusion import RangingOdometry
     from nrio.models.inertial import InertialNet
     from nrio.models.measurement import GraphMeasurement
@@ -173,12 +172,11 @@ def section_schemas() -> dict[str, tuple[type, bool]]:
     inertial = schema_from_signature(
         InertialNet.__init__, "InertialSchema", (), CHECKS["model.inertial"]
     )
-    # RangingOdometry's own arguments and the options it routes to its two parts
+    # RangingOdometry's own arguments and the options it routes to its graph
     parts = [
         schema_from_signature(fn, name, skip, CHECKS["model"])
         for fn, name, skip in (
             (RangingOdometry.__init__, "VariantSchema", ("graph_net", "inertial")),
-            (PoseFilter.__init__, "FilterSchema", ("inertial",)),
             (GraphMeasurement.__init__, "GraphSchema", ("graph_net", "feat_dim", "with_variance")),
         )
     ]
@@ -353,7 +351,7 @@ def checked_rotation_correction(model, value: str | None, key: str) -> str | Non
     if value is None:
         return None
     try:
-        model.filter.check_rotation_correction(str(value))
+        model.check_rotation_correction(str(value))
     except ValueError as e:
-        raise ConfigError(key, f"model {model.name}: {e}") from None
+        raise ConfigError(key, str(e)) from None
     return str(value)

@@ -37,7 +37,7 @@ model:
   start_height_prior: true   # the start's height fused with the train flights' heights
   start_pos_sigma: 2.0       # m, std of a ULS start (30 m out its height is off by > 1 m)
 ir:                          # the IR variants alone
-  rotation_correction: ranging   # the heading held by the lever-arm yaw step (filter.py)
+  rotation_correction: ranging   # the heading held by the lever-arm yaw step (fusion.py)
   correction_gain: learned       # the graph's translation through a learned Kalman-like gain
 baselines:
   eskf:

@@ -40,7 +40,7 @@ model:
   ls_rotation: true          # ULSG's body node also reads the ULS orientation
   prior_gn_step: true        # the body node reads one Gauss-Newton update of the prior (measurement.py)
 ir:                          # the IR variants alone
-  rotation_correction: ranging   # the heading held by the lever-arm yaw step (filter.py)
+  rotation_correction: ranging   # the heading held by the lever-arm yaw step (fusion.py)
 baselines:
   eskf:
     range_noise: learned     # range noise and bias fitted on data.train (not the simulator's)

@@ -19,6 +19,6 @@ length_scale: 1.0      # metres per network length unit (set per scene by the ex
 residual_scale: 0.1    # metres per unit of the residual-like inputs
 graph_layout: dense    # dense | padded | sparse: how step graphs reach the GAT (speed only; measurement.py)
 # true: the start's height is fused with the train flights' heights (mean, std; fitted by
-# nrio-train, carried in the checkpoint; filter.py); a ULS height far out is metres off
+# nrio-train, carried in the checkpoint; fusion.py); a ULS height far out is metres off
 start_height_prior: false
-rotation_correction: graph  # graph | ranging (IR variants: a yaw step from the tags' lever arms; filter.py)
+rotation_correction: graph  # graph | ranging (IR variants: a yaw step from the tags' lever arms; fusion.py)

@@ -147,12 +147,12 @@ def run(cfg: DictConfig, run_dir: Path) -> dict[str, float]:
         }
     for anchor, offset in sorted(dm.range_bias.anchor_offset.items() if dm.range_bias else []):
         log.info("range_bias: anchor %s moved by %s m from its survey", anchor, offset.round(4))
-    if module.model.filter.start_height_prior:  # the train flights' heights, in the state dict
+    if module.model.start_height_prior:  # the train flights' heights, in the state dict
         try:
             mean, std = height_prior(dm.sequences["train"])
         except ValueError as e:
             raise ConfigError("model.start_height_prior", str(e)) from None
-        module.model.filter.set_start_height(mean, std)
+        module.model.set_start_height(mean, std)
         log.info("start height prior from the train flights: %.3f +- %.3f m", mean, std)
     ckpt_path = cfg.ckpt_path
     if ckpt_path == "last":  # the newest checkpoint that loads (a corrupt one is skipped)

@@ -5,7 +5,7 @@ anchor position and range, optionally the residual at the prior; tag nodes: leve
 body node: the prior, optionally the ULS pose, one Gauss-Newton update of the prior, the
 inertial features and the prior's variance) and runs the graph network on them. What comes out
 is a `Measurement`: a translation and a rotation to apply to the prior, in N, and (for the
-learned gain of `nrio.models.filter.PoseFilter`) the network's variance of its translation.
+learned gain of `nrio.models.fusion.RangingOdometry`) the network's variance of its translation.
 How much of it is applied is the filter's business.
 """
 

@@ -14,7 +14,6 @@ import roma
 import torch
 from torch import Tensor
 
-from nrio.geometry.rotations import level_with_gravity
 from nrio.models.fusion import RangingOdometry
 from nrio.training.checkpoint_io import CHECKPOINT_KEY
 from nrio.training.guards import NonFiniteGuard
@@ -118,16 +117,13 @@ class NRIOModule(L.LightningModule):
         p0, R0, from_uls = self.initial_pose(batch, train)
         # the start's std: ULS's (as online) or the noise drawn here (learned gain, height prior)
         noisy = torch.full_like(p0[:, 0], max(self.init_pos_sigma, 1e-3))
-        pos_sigma = torch.where(from_uls, self.model.filter.start_pos_sigma, noisy)
-        n_rot = batch["n_rot"][:, 0]
-        if not self.model.uses_imu:
-            return self.model.initial_state(p0, R0, pos_sigma=pos_sigma, n_rot=n_rot)
-        f_b = self.model.filter.mean_specific_force(batch["imu"][:, 0], batch["imu_mask"][:, 0])
-        R0 = torch.where(from_uls[:, None, None], level_with_gravity(R0, f_b), R0)
-        v0 = batch["gt_v_w"][:, 0]
-        if train:
-            v0 = v0 + torch.randn_like(v0) * self.init_vel_sigma
-        return self.model.initial_state(p0, R0, v0, pos_sigma=pos_sigma, n_rot=n_rot)
+        kw = dict(pos_sigma=torch.where(from_uls, self.model.start_pos_sigma, noisy))
+        if self.model.uses_imu:
+            v0 = batch["gt_v_w"][:, 0]
+            if train:
+                v0 = v0 + torch.randn_like(v0) * self.init_vel_sigma
+            kw.update(v_w=v0, imu=batch["imu"][:, 0], imu_mask=batch["imu_mask"][:, 0])
+        return self.model.initial_state(p0, R0, level=from_uls, n_rot=batch["n_rot"][:, 0], **kw)
 
     def initial_pose(self, batch: dict[str, Tensor], train: bool) -> tuple[Tensor, Tensor, Tensor]:
         """Start pose (p [B,3], R [B,3,3]) of each window and whether it is the ULS one [B]."""
@@ -255,7 +251,7 @@ class NRIOModule(L.LightningModule):
         constant, not weights to shrink)."""
         if not self.model.learned_gain:
             return [{"params": list(self.parameters())}]
-        noise = self.model.filter.process_noise_raw
+        noise = self.model.process_noise_raw
         rest = [p for p in self.parameters() if p is not noise]
         return [{"params": rest}, {"params": [noise], "weight_decay": 0.0}]
 

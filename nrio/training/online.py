@@ -15,7 +15,7 @@ from nrio.data.sequence import Sequence
 from nrio.data.trajectory import Trajectory
 from nrio.geometry.rotations import pr_to_poses, yaw_rotmat
 from nrio.lsq.bias import PairBias
-from nrio.models.fusion import STATIC_INPUTS, RangingOdometry
+from nrio.models.fusion import STATIC_INPUTS, RangingOdometry, State
 from nrio.training.prepare import IMU_KEYS, imu_slots_used, prepare_sequence
 
 
@@ -38,10 +38,8 @@ def start_state(model: RangingOdometry, x: dict[str, torch.Tensor], start_yaw_de
     if start_yaw_deg:
         yaw = torch.full(R0.shape[:1], math.radians(start_yaw_deg), dtype=R0.dtype)
         R0 = yaw_rotmat(yaw) @ R0
-    f_b = None
-    if model.uses_imu:
-        f_b = model.filter.mean_specific_force(x["imu"], x["imu_mask"])
-    return model.initial_state(x["uls_pos_w"], R0, f_b=f_b, n_rot=x["n_rot"])
+    imu = {k: x[k] for k in ("imu", "imu_mask") if k in x}
+    return model.initial_state(x["uls_pos_w"], R0, n_rot=x["n_rot"], **imu)
 
 
 def online_step(
@@ -69,7 +67,7 @@ def online_step(
     now = started | begin
     if bool(begin.any()) or state is None:
         fresh = start_state(model, x, start_yaw_deg)
-        state = fresh if state is None else model.filter.select(started, state, fresh)
+        state = fresh if state is None else _select(started, state, fresh)
     if not bool(now.any()):
         return state, now, (x["uls_pos_w"], x["uls_R_w"])
     state, _ = model.step(state, x)
@@ -137,6 +135,15 @@ def run_online_many(
         if not np.isfinite(poses).all():
             raise FloatingPointError(f"{model.name}: non-finite pose in an online pass ({i})")
         out.append((poses, (started[i, :n] & p["mask"].flatten(1).any(-1)).numpy()))
+    return out
+
+
+def _select(keep: torch.Tensor, a: State, b: State) -> State:
+    """Per item of the batch: state ``a`` where ``keep`` [B], else ``b`` (same keys)."""
+    out = {}
+    for key, va in a.items():
+        m = keep[None, :, None] if key == "h" else keep.view(-1, *([1] * (va.dim() - 1)))
+        out[key] = torch.where(m, va, b[key])  # the GRU state is [layers, B, H]
     return out
 
 

@@ -64,7 +64,7 @@ def test_the_gain_is_the_variance_ratio_and_the_variance_is_carried(prep):
     model = _model()
     _set_head(model, [0.3, -0.2, 0.1], log_var=0.0)  # S = residual_scale^2 = 0.01 m^2
     state = _start(model, prep, 5, sigma=0.2)
-    q = torch.nn.functional.softplus(model.filter.process_noise_raw)
+    q = torch.nn.functional.softplus(model.process_noise_raw)
     dt = prep["step_dt"][6]
     P = 0.04 + q * dt  # the prior's variance after the step's growth
     new, out = model.step(state, _step_input(prep, 6))
@@ -100,7 +100,7 @@ def test_a_step_without_ranges_keeps_its_prior_and_grows_the_variance(prep):
     x = _step_input(prep, 6)
     x["mask"] = torch.zeros_like(x["mask"])
     new, out = model.step(state, x)
-    q = torch.nn.functional.softplus(model.filter.process_noise_raw)
+    q = torch.nn.functional.softplus(model.process_noise_raw)
     torch.testing.assert_close(new["P"][0], 0.01 + q * prep["step_dt"][6])
     torch.testing.assert_close(out["gain"], torch.zeros_like(out["gain"]))
 
@@ -113,7 +113,7 @@ def test_an_untrained_model_returns_its_prior_and_online_starts_from_start_pos_s
     s_plain = plain.initial_state(prep["gt_p_w"][:1], prep["gt_R_w"][:1])
     s_gain = model.initial_state(prep["gt_p_w"][:1], prep["gt_R_w"][:1])
     # the same inertial net (same seed) and a zero head: both give the IMU prior
-    plain.filter.inertial.load_state_dict(model.filter.inertial.state_dict())
+    plain.inertial.load_state_dict(model.inertial.state_dict())
     _, a = plain.step(s_plain, _step_input(prep, 1))
     _, b = model.step(s_gain, _step_input(prep, 1))
     torch.testing.assert_close(a["p_w"], b["p_w"])
@@ -129,8 +129,8 @@ def test_gradients_reach_the_process_noise_and_the_variance_head(prep):
         state, out = model.step(state, _step_input(prep, k))
         loss = loss + ((out["p_w"] - prep["gt_p_w"][k]) ** 2).sum()
     loss.backward()
-    assert model.filter.process_noise_raw.grad is not None
-    assert model.filter.process_noise_raw.grad.abs().sum() > 0
+    assert model.process_noise_raw.grad is not None
+    assert model.process_noise_raw.grad.abs().sum() > 0
     assert model.measurement.net.head[-1].weight.grad[6:9].abs().sum() > 0
 
 

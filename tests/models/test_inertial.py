@@ -106,7 +106,7 @@ def test_ir_rollout_gradients_reach_both_networks(flight, use_ls):
     _, prep = flight
     model = _ir_model(use_ls).double()
     torch.nn.init.normal_(model.measurement.net.head[-1].weight, std=0.1)
-    torch.nn.init.normal_(model.filter.inertial.delta_head[-1].weight, std=0.1)
+    torch.nn.init.normal_(model.inertial.delta_head[-1].weight, std=0.1)
     B, K = 2, 6
     batch = {k: torch.stack([prep[k][s : s + K] for s in (0, 40)]) for k in model.step_inputs}
     batch.update(
@@ -123,11 +123,11 @@ def test_ir_rollout_gradients_reach_both_networks(flight, use_ls):
     assert out["delta_w"].shape == (B, K, 3)
     loss = (out["p_n"] ** 2).sum() + (out["delta_w"] ** 2).sum()
     loss.backward()
-    for part in (model.measurement.net, model.filter.inertial):
+    for part in (model.measurement.net, model.inertial):
         grads = [p.grad for p in part.parameters() if p.grad is not None]
         assert grads and all(torch.isfinite(g).all() for g in grads)
         assert any(g.abs().sum() > 0 for g in grads)
-    assert model.filter.velocity_gain_logit.grad is not None
+    assert model.velocity_gain_logit.grad is not None
 
 
 def test_ir_online_pass_is_finite_and_causal(flight):
@@ -157,8 +157,8 @@ def test_carried_velocity_and_bias_stay_bounded(flight):
     for k in range(40):
         x = dict(static, **{key: prep[key][k][None] for key in model.step_inputs})
         state, _ = model.step(state, x)
-    assert state["v"].norm() <= model.filter.max_speed + 1e-9
-    assert state["b"].abs().max() <= model.filter.max_accel_bias + 1e-12
+    assert state["v"].norm() <= model.max_speed + 1e-9
+    assert state["b"].abs().max() <= model.max_accel_bias + 1e-12
 
 
 def test_rotation_correction_is_checked():
@@ -186,32 +186,30 @@ def test_ranging_yaw_step_turns_back_to_the_true_heading(flight, err):
     ranges it lands within a tenth of the error of the truth (the opposite sign, near size)."""
     _, prep = flight
     model = _ir_model(True).double()
-    model.filter.heading_gain, model.filter.max_heading_step = 1.0, 1.0
+    model.heading_gain, model.max_heading_step = 1.0, 1.0
     x, p, R = _frame_at_truth(prep, 20, err, model)
-    step = math.degrees(model.filter._ranging_yaw_step(x, p, R).item())
+    step = math.degrees(model._ranging_yaw_step(x, p, R).item())
     assert abs(step + err) < 0.1 * abs(err), (err, step)
-    model.filter.heading_gain = 0.05
-    assert math.degrees(model.filter._ranging_yaw_step(x, p, R).item()) == pytest.approx(
-        0.05 * step
-    )
+    model.heading_gain = 0.05
+    assert math.degrees(model._ranging_yaw_step(x, p, R).item()) == pytest.approx(0.05 * step)
 
 
 def test_ranging_yaw_step_is_bounded_robust_and_zero_without_ranges(flight):
     _, prep = flight
     model = _ir_model(True).double()
-    model.filter.heading_gain, model.filter.max_heading_step = 1.0, 1.0
+    model.heading_gain, model.max_heading_step = 1.0, 1.0
     x, p, R = _frame_at_truth(prep, 20, 6.0, model)
-    clean = model.filter._ranging_yaw_step(x, p, R).item()
+    clean = model._ranging_yaw_step(x, p, R).item()
     nlos = dict(x, ranges=x["ranges"].clone())
     nlos["ranges"][0, 0, 0] += 3.0  # one NLOS range, 3 m long
-    robust = model.filter._ranging_yaw_step(nlos, p, R).item()
-    model.filter.heading_huber = 1e3  # no down-weighting: plain least squares
-    plain = model.filter._ranging_yaw_step(nlos, p, R).item()
+    robust = model._ranging_yaw_step(nlos, p, R).item()
+    model.heading_huber = 1e3  # no down-weighting: plain least squares
+    plain = model._ranging_yaw_step(nlos, p, R).item()
     assert abs(robust - clean) < 0.5 * abs(plain - clean)
     none = dict(x, mask=torch.zeros_like(x["mask"]))
-    assert model.filter._ranging_yaw_step(none, p, R).item() == 0.0
-    model.filter.max_heading_step = 0.01
-    assert model.filter._ranging_yaw_step(x, p, R).abs().item() == pytest.approx(0.01)
+    assert model._ranging_yaw_step(none, p, R).item() == 0.0
+    model.max_heading_step = 0.01
+    assert model._ranging_yaw_step(x, p, R).abs().item() == pytest.approx(0.01)
 
 
 def test_ranging_heading_recovers_a_wrong_start_online(flight):
@@ -223,7 +221,7 @@ def test_ranging_heading_recovers_a_wrong_start_online(flight):
     errors = {}
     for mode in ("graph", "ranging"):
         model.rotation_correction = mode
-        model.filter.heading_gain = 0.1
+        model.heading_gain = 0.1
         R0 = (
             yaw_rotmat(torch.tensor([math.radians(30.0)], dtype=torch.float64)) @ prep["gt_R_w"][:1]
         )

@@ -40,7 +40,7 @@ def _start(model, z, sigma, n_rot=None):
 
 def test_the_start_height_is_the_inverse_variance_mean_and_xy_are_kept():
     model = _model()
-    model.filter.set_start_height(2.0, 0.5)
+    model.set_start_height(2.0, 0.5)
     state = _start(model, z=5.0, sigma=1.0)
     w_start, w_prior = 1.0, 4.0  # 1 / 1^2, 1 / 0.5^2
     expected = (5.0 * w_start + 2.0 * w_prior) / (w_start + w_prior)
@@ -54,7 +54,7 @@ def test_the_start_height_is_the_inverse_variance_mean_and_xy_are_kept():
 
 def test_with_the_learned_gain_the_variance_starts_fused_per_axis_of_n():
     model = _model(correction_gain="learned")
-    model.filter.set_start_height(2.0, 0.5)
+    model.set_start_height(2.0, 0.5)
     fused = 1.0 / (1.0 + 4.0)
     state = _start(model, z=5.0, sigma=1.0)  # N's axes are W's
     torch.testing.assert_close(state["P"][0], torch.tensor([1.0, 1.0, fused], dtype=torch.float64))
@@ -75,23 +75,21 @@ def test_without_a_prior_set_or_with_a_bad_one_it_fails_clearly():
     with pytest.raises(ValueError, match="no height prior was set"):
         _start(model, z=5.0, sigma=1.0)
     with pytest.raises(ValueError, match="std"):
-        model.filter.set_start_height(2.0, 0.0)
+        model.set_start_height(2.0, 0.0)
     with pytest.raises(ValueError, match="finite"):
-        model.filter.set_start_height(float("nan"), 0.5)
+        model.set_start_height(float("nan"), 0.5)
     plain = RangingOdometry(functools.partial(UWBGraphNet, hidden=16, heads=2, layers=2))
     with pytest.raises(ValueError, match="start_height_prior=true"):
-        plain.filter.set_start_height(2.0, 0.5)
+        plain.set_start_height(2.0, 0.5)
     assert "start_height" not in plain.state_dict()  # old checkpoints load as before
 
 
 def test_the_prior_travels_in_the_state_dict():
     model = _model()
-    model.filter.set_start_height(1.7, 0.3)
+    model.set_start_height(1.7, 0.3)
     other = _model()
     other.load_state_dict(model.state_dict())
-    torch.testing.assert_close(
-        other.filter.start_height, torch.tensor([1.7, 0.3], dtype=torch.float64)
-    )
+    torch.testing.assert_close(other.start_height, torch.tensor([1.7, 0.3], dtype=torch.float64))
 
 
 def _flight(name, z, planar=False):

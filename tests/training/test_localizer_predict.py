@@ -286,16 +286,16 @@ def test_a_learned_gain_run_trains_loads_and_streams_like_its_offline_pass(
     assert model.learned_gain
     saved = torch.load(ckpt, map_location="cpu", weights_only=False)
     torch.testing.assert_close(
-        model.filter.process_noise_raw, saved["state_dict"]["model.filter.process_noise_raw"]
+        model.process_noise_raw, saved["state_dict"]["model.process_noise_raw"]
     )
     groups = saved["optimizer_states"][0]["param_groups"]
     assert [g["initial_lr"] for g in groups] == pytest.approx([1e-3, 1e-3])
     assert groups[1]["weight_decay"] == 0.0 and len(groups[1]["params"]) == 1
-    assert model.filter.start_height_prior == bool(extra)
+    assert model.start_height_prior == bool(extra)
     if extra:
         z = read_sequence(root / "a").gt_at_steps()[:, 2]
         torch.testing.assert_close(
-            model.filter.start_height, torch.tensor([z.mean(), z.std()], dtype=torch.float32)
+            model.start_height, torch.tensor([z.mean(), z.std()], dtype=torch.float32)
         )
     seq = read_sequence(root / "c")
     offline, _ = run_online(model, prepare_sequence(seq, info["prior_uls"]))
