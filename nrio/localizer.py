@@ -7,32 +7,21 @@ for t, ranges, imu_t, imu in stream:          # ranges [M, A] (NaN or mask for m
     pose = loc.step(t, ranges, imu_t=imu_t, imu=imu)   # [7]: x y z qx qy qz qw in W
 ```
 Per step it does what the offline pipeline does for a whole sequence (`prepare_sequence` +
-`run_online`): the nominal frame from the anchors in range, the ULS prior of that frame, the IMU
-samples since the previous step, then `nrio.training.online.online_step`, the step the offline
-pass runs too. The same inputs give the same poses as `run_online` (tested). A run starts at
-the first step after the first one whose ULS pose is valid; until then `step` returns the ULS
-pose and `valid` is False.
+`run_online`): the nominal frame from the anchors in range, the ULS prior of that frame
+(`nrio.lsq.uls.FrameSolver.solve_uls`), the IMU samples since the previous step, then
+`nrio.training.online.online_step`, the step the offline pass runs too. The same inputs give
+the same poses as `run_online` (tested). A run starts at the first step after the first one
+whose ULS pose is valid; until then `step` returns the ULS pose and `valid` is False.
 
 Asynchronous ranges (a radio that ranges one anchor at a time): with ``resample_hz`` (taken
 from the checkpoint of a model trained with ``data.resample_hz``) feed each range, or any
 ranges that share a timestamp, to ``add`` as they arrive; it assembles steps at that rate the
-way the offline pipeline does (`nrio.data.steps`: each pair's latest range at most
-``resample_max_age_s`` old) and returns the pose of every step completed::
+way the offline pipeline does (`nrio.data.steps`) and returns the pose of every step completed::
 
-    loc = Localizer.from_checkpoint(ckpt, anchors_w, tags_b)       # resample_hz from it
     for t, ranges, mask, imu_t, imu in stream:     # in time order; either part may be empty
         for t_step, pose in loc.add(t, ranges, mask, imu_t=imu_t, imu=imu):
             ...
     for t_step, pose in loc.flush(): ...           # the steps up to the last input
-
-A model trained with ``range_bias`` (ranges corrected per tag-anchor pair) needs the ids of the
-tags and anchors, in the order of ``tags_b`` / ``anchors_w``, to look its biases up:
-``Localizer.from_checkpoint(ckpt, anchors_w, tags_b, tag_ids, anchor_ids)``; with
-``range_bias=installation`` the surveyed ``anchors_w`` are moved by the offsets the training
-fitted.
-
-The one-frame ULS is `nrio.lsq.uls.FrameSolver.solve_uls`: the least-squares problem of
-`solve_poses` on the one frame, without tensors in or out.
 """
 
 from __future__ import annotations
@@ -82,24 +71,20 @@ def load_model(path: str | Path) -> tuple[RangingOdometry, dict]:
     from nrio.training.checkpoint_io import CorruptCheckpointError, load_checkpoint
 
     path = checkpoint_path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"checkpoint {path} does not exist")
-    try:
-        ckpt = load_checkpoint(path)  # as data: a checkpoint that could run code is refused
+    try:  # as data: a checkpoint that could run code is refused; a missing one is not found
+        ckpt = load_checkpoint(path)
     except CorruptCheckpointError as e:  # truncated, not a checkpoint, or unsafe
         raise ValueError(f"checkpoint {path} cannot be read: {e}") from e
-    info = ckpt.get(CHECKPOINT_KEY) if isinstance(ckpt, dict) else None
+    info = ckpt.get(CHECKPOINT_KEY)  # load_checkpoint returns dicts alone
     if not info or "model" not in info:
         raise ValueError(
             f"checkpoint {path} has no '{CHECKPOINT_KEY}' entry with the model config "
             "(was it written by nrio-train?)"
         )
     model = instantiate(info["model"])
-    prefix = "model."
-    state = {k[len(prefix) :]: v for k, v in ckpt["state_dict"].items() if k.startswith(prefix)}
-    model.load_state_dict(state)
-    model.eval()
-    return model, info
+    state = ckpt["state_dict"]  # the NRIOModule's: the model's weights under "model."
+    model.load_state_dict({k[6:]: v for k, v in state.items() if k.startswith("model.")})
+    return model.eval(), info
 
 
 class Localizer:
@@ -149,16 +134,15 @@ class Localizer:
         if self.uls.get("side") is None:
             self.uls["side"] = Meta(body_side=body_side).side
         self.max_imu_gap = max_imu_gap
-        self.dtype = next(model.parameters()).dtype
-        f = self.dtype
-        self._static = {
-            "anchors_w": torch.from_numpy(self.anchors_w).to(f)[None],
-            "tags_b": torch.from_numpy(self.tags_b).to(f)[None],
-            "tag_valid": torch.ones(1, len(self.tags_b), dtype=torch.bool),
-            "planar": torch.tensor([self.planar]),
-            "height": torch.tensor([float(height or 0.0)], dtype=f),
-        }
-        self._np_dtype = torch.empty(0, dtype=f).numpy().dtype  # the inputs, cast in numpy
+        self.dtype = next(model.parameters()).dtype  # of every input (cast in numpy)
+        self._np_dtype = torch.empty(0, dtype=self.dtype).numpy().dtype
+        self._static = self._batch(
+            anchors_w=self.anchors_w, tags_b=self.tags_b, height=height or 0.0
+        )
+        self._static.update(
+            tag_valid=torch.ones(1, len(self.tags_b), dtype=torch.bool),
+            planar=torch.tensor([self.planar]),
+        )
         kw = {k: v for k, v in self.uls.items() if k != "dtype"}  # dtype: of solve_poses' outputs
         if kw.pop("init", None) is not None:
             raise ValueError("the Localizer's ULS starts from its linear initialisation")
@@ -309,16 +293,15 @@ class Localizer:
         else:
             uls_pose, status, _, _ = self._uls.solve_uls(ranges, mask)
             uls_ok = status == STATUS_OK
-        npf = self._np_dtype
-        x = dict(self._static)
+        x = dict(self._static, mask=torch.from_numpy(mask[None]), uls_valid=torch.tensor([uls_ok]))
         x.update(
-            n_center=torch.from_numpy(c.astype(npf)[None]),
-            n_rot=torch.from_numpy(Rn.astype(npf)[None]),
-            ranges=torch.from_numpy(ranges.astype(npf)[None]),
-            mask=torch.from_numpy(mask[None]),
-            uls_pos_w=torch.from_numpy(uls_pose[None, :3].astype(npf)),
-            uls_R_w=torch.from_numpy(quat_to_matrix(uls_pose[3:]).astype(npf)[None]),
-            uls_valid=torch.tensor([uls_ok]),
+            self._batch(
+                n_center=c,
+                n_rot=Rn,
+                ranges=ranges,
+                uls_pos_w=uls_pose[:3],
+                uls_R_w=quat_to_matrix(uls_pose[3:]),
+            )
         )
         first = self._t_prev is None  # a step without a previous one: no interval to run
         dt = 0.0 if first else float(t) - self._t_prev
@@ -346,10 +329,9 @@ class Localizer:
             weights = imu_sample_weights(imu_t, self._imu_t_prev, self.max_imu_gap)
             mask = np.ones(len(imu_t), dtype=bool)
             self._imu_t_prev = float(imu_t[-1])
-        npf = self._np_dtype
-        return {
-            "imu": torch.from_numpy(samples.astype(npf)[None]),
-            "imu_dt": torch.from_numpy(weights.astype(npf)[None]),
-            "imu_mask": torch.from_numpy(mask[None]),
-            "step_dt": torch.tensor([dt], dtype=self.dtype),
-        }
+        out = self._batch(imu=samples, imu_dt=weights, step_dt=dt)
+        return dict(out, imu_mask=torch.from_numpy(mask[None]))
+
+    def _batch(self, **arrays) -> dict[str, torch.Tensor]:
+        """Arrays as the model's inputs: a batch of one, in the model's dtype (cast in numpy)."""
+        return {k: torch.from_numpy(np.asarray(v, self._np_dtype)[None]) for k, v in arrays.items()}

@@ -1,16 +1,12 @@
 """ULS: least-squares body poses from multi-tag UWB ranges (the paper's Ceres baseline).
 
-`FrameSolver` sets up one problem (anchors, tags, the body's geometry, `SolverOptions`) and
-solves one frame: `FrameSolver.solve_uls` as ULS solves it, `FrameSolver.solve` from a given
-pose (ULS-kNN). `solve_poses` runs the same problem over every frame of a sequence. All run the
-least-squares core (`nrio.lsq.core`, which documents the parameterisation, residuals, robust
-losses, steps, linear start and mirror test): each frame from a closed-form linear start or a
-given pose, by Levenberg-Marquardt with analytic Jacobians. Where the tags cannot fix the
-rotation (one tag, or all tags within `TAG_LINE_TOL` of a line; planar: of one point), only the
-position is solved at a fixed rotation (the initial pose's, else identity), and
-`LSResult.rotation` is False: the returned rotation is no estimate.
-
-Frames that cannot be solved are flagged in their status, never returned silently wrong.
+`FrameSolver` is one problem (anchors, tags, the body's geometry, `SolverOptions`) and solves
+one frame: as ULS does (`FrameSolver.solve_uls`) or from a given pose (`FrameSolver.solve`,
+ULS-kNN); `solve_poses` runs it over every frame of a sequence. All run the least-squares core
+(`nrio.lsq.core`: parameterisation, residuals, robust losses, steps, linear start, mirror
+test). Where the tags cannot fix the rotation (`rotation_observable`) the position alone is
+solved, at the initial rotation, and `LSResult.rotation` is False. Frames that cannot be solved
+are flagged in their status, never returned silently wrong.
 """
 
 from __future__ import annotations

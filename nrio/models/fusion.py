@@ -1,31 +1,19 @@
 """The recurrent ranging(-inertial) odometry model: a filter around the graph network.
 
-Variants are compositions of the same parts (chosen by config, never by subclassing):
-- UG: the graph network alone; its prior is its own previous estimate.
-- ULSG: UG whose body node also carries the least-squares (ULS) x, y in N.
-- IR-UG / IR-ULSG: an IMU network (`nrio.models.inertial.InertialNet`) predicts the pose delta
-  since the previous step; the prior is the previous estimate (+) that delta and the inertial
-  features join the body node.
+Variants are configs of the same parts, never subclasses: UG (the graph network alone; its
+prior is its own previous estimate), ULSG (UG whose body node also reads the ULS pose), IR-UG
+and IR-ULSG (an IMU network, `nrio.models.inertial.InertialNet`, predicts the pose delta since
+the previous step: the prior is the previous estimate (+) that delta, and its features join the
+body node).
 
-The boundary is TLIO's (Liu et al., 2020): `RangingOdometry` is the filter. It owns the
-recurrent state: the pose ``p`` [B,3], ``R`` [B,3,3] in W, and for the IMU variants the velocity
-``v`` [B,3] and accelerometer-bias estimate ``b`` [B,3] (in W) and the IMU network's GRU state
-``h``, with the learned gain the prior position's variance ``P`` [B,3] per axis of N. Each
-`step` is
-
-1. **predict**: the prior, the previous estimate moved by the IMU network's pose delta
-   (positions add, rotations compose) where there is one;
-2. **measure**: `nrio.models.measurement.GraphMeasurement` turns the prior and the step's
-   ranges into a pose correction (and its variance);
-3. **update**: the translation applied whole (the paper's) or through a Kalman-like gain
-   K = P / (P + S); the rotation applied (``graph``, the paper's) or replaced by a damped yaw
-   step from the range residuals through the tags' lever arms (``ranging``); a planar body
-   kept level at its height; the velocity and bias corrected like an alpha-beta-gamma filter's
-   by learned gains times the update's innovation.
-
-Per step k everything the graph sees is in that step's nominal frame N_k (``frame="nominal"``,
-the paper's; ``"world"``: N = W, the paper's Sec. IV-D ablation). Steps without any range keep
-their prior.
+The boundary is TLIO's (Liu et al., 2020): `RangingOdometry` is the filter, which owns the
+recurrent state (the pose ``p`` [B,3], ``R`` [B,3,3] in W; IMU variants: the velocity ``v`` and
+accelerometer bias ``b`` [B,3] in W and the IMU network's GRU state ``h``; the learned gain: the
+prior position's variance ``P`` [B,3] per axis of N) and its update rules. Each `step` predicts
+the prior, has `nrio.models.measurement.GraphMeasurement` turn the prior and the step's ranges
+into a pose correction (and its variance), and updates the state with it (`update`). Per step
+k the graph works in that step's nominal frame N_k (``frame="nominal"``, the paper's;
+``"world"``: N = W, the paper's Sec. IV-D ablation). Steps without any range keep their prior.
 """
 
 from __future__ import annotations
@@ -354,7 +342,10 @@ class RangingOdometry(nn.Module):
         frame: tuple[Tensor, Tensor],
     ) -> tuple[State, dict[str, Tensor]]:
         """The new state from the prior and the step's measurement (in the step's frame N
-        ``frame``: center [B,3], axes [B,3,3]), and the step's outputs (`step`)."""
+        ``frame``: center [B,3], axes [B,3,3]), and the step's outputs (`step`): the translation
+        applied whole or through the learned gain, the rotation the graph's or the ranging yaw
+        step's, a planar body kept level at its height, the velocity and bias corrected like an
+        alpha-beta-gamma filter's (`_velocity_and_bias`)."""
         c, Rn = frame
         has = meas.has_ranges
         outputs: dict[str, Tensor] = {}

@@ -37,10 +37,9 @@ CHECKPOINT_KEY = "nrio"  # what NRIOModule adds to its checkpoints: the model's 
 class CorruptCheckpointError(RuntimeError):
     """A checkpoint file exists but cannot be loaded (truncated, corrupt or not a checkpoint)."""
 
-    def __init__(self, path: str | Path, reason: str):
-        self.path = str(path)
-        self.reason = reason
-        super().__init__(f"{self.path}: corrupt or truncated checkpoint ({reason})")
+    def __init__(self, path: str | Path, reason: str, message: str | None = None):
+        self.path, self.reason = str(path), reason
+        super().__init__(message or f"{self.path}: corrupt or truncated checkpoint ({reason})")
 
 
 class UnsafeCheckpointError(CorruptCheckpointError):
@@ -48,12 +47,11 @@ class UnsafeCheckpointError(CorruptCheckpointError):
     code, so it is refused (checkpoints load with ``torch.load(weights_only=True)``)."""
 
     def __init__(self, path: str | Path, reason: str):
-        self.path = str(path)
-        self.reason = reason
-        RuntimeError.__init__(
-            self,
-            f"{self.path}: refused to load: the checkpoint holds Python objects beyond tensors "
-            f"and plain data, which could run code ({reason}); nrio's own checkpoints hold none",
+        super().__init__(
+            path,
+            reason,
+            f"{path}: refused to load: the checkpoint holds Python objects beyond tensors and "
+            f"plain data, which could run code ({reason}); nrio's own checkpoints hold none",
         )
 
 

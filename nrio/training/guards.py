@@ -62,10 +62,3 @@ class NonFiniteGuard:
             self.skipped,
         )
         return False
-
-    def state_dict(self) -> dict:
-        return {"skipped": self.skipped, "consecutive": self.consecutive}
-
-    def load_state_dict(self, state: dict) -> None:
-        self.skipped = int(state.get("skipped", 0))
-        self.consecutive = int(state.get("consecutive", 0))

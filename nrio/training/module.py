@@ -56,13 +56,10 @@ class NRIOModule(L.LightningModule):
         init_vel_sigma: std (m/s) of the noise on the ground-truth start velocity of a training
             window (IR variants; validation windows start at rest, like an online run).
         tbptt: truncated back-propagation length (steps; None = the whole window).
-        compile: run the training windows' steps through `torch.compile` (one compiled
-            `RangingOdometry.step`, reused by every step of every batch: the per-step glue of
-            small ops fused into a few kernels; docs/training.md, Compiling). The compiled step
-            builds its graphs in the ``padded`` layout (no data-dependent shapes) over the
-            anchors each window measures (`RangingOdometry.compact_anchors`), so a run with it
-            is not bitwise the same as one without. Validation windows and the online
-            passes run eagerly. The first training batch pays for the compilation (minutes).
+        compile: run the training windows' steps through one `torch.compile`d
+            `RangingOdometry.step`, in the ``padded`` graph layout over the anchors each window
+            measures (`RangingOdometry.compact_anchors`); not bitwise the same run as without.
+            Validation and the online passes run eagerly (docs/training.md, Compiling).
         compile_backend: `torch.compile`'s backend (``inductor``: generated C++ kernels, needs
             a C++ compiler; ``aot_eager``: traced, no code generation, for tests).
         config: what a checkpoint must carry to rebuild the model without the run's config
@@ -225,22 +222,17 @@ class NRIOModule(L.LightningModule):
         exp = getattr(self.logger, "experiment", None)
         if self._val_plot is None or not hasattr(exp, "add_figure"):
             return
-        import matplotlib
+        from matplotlib.figure import Figure  # no pyplot: no global backend or figure list
 
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-
-        fig, ax = plt.subplots(figsize=(5, 5))
+        fig = Figure(figsize=(5, 5))
+        ax = fig.subplots()
         for key, style in (("gt", "k-"), ("uls", "b."), ("est", "g-")):
             xy = self._val_plot[key]
             ax.plot(xy[:, 0], xy[:, 1], style, label=key, ms=2)
-        ax.set_aspect("equal")
-        ax.set_xlabel("x [m]")
-        ax.set_ylabel("y [m]")
-        ax.legend()
+        ax.set(aspect="equal", xlabel="x [m]", ylabel="y [m]")
         ax.set_title(f"first validation window, epoch {self.current_epoch}")
+        ax.legend()
         exp.add_figure("val/trajectory", fig, global_step=self.global_step)
-        plt.close(fig)
 
     def on_save_checkpoint(self, checkpoint: dict) -> None:
         checkpoint[CHECKPOINT_KEY] = {"version": 1, **self.config}

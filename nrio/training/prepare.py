@@ -11,23 +11,10 @@ from nrio.data.sequence import Sequence
 from nrio.geometry.nominal import nominal_frames
 from nrio.lsq.bias import PairBias
 from nrio.lsq.uls import rotation_observable, solve_sequence
+from nrio.models.fusion import IMU_INPUTS, STATIC_INPUTS, STEP_INPUTS
 
-STEP_KEYS = (
-    "n_center",
-    "n_rot",
-    "ranges",
-    "mask",
-    "uls_pos_w",
-    "uls_valid",
-    "uls_R_w",
-    "gt_p_w",
-    "gt_R_w",
-    "gt_v_w",
-    "step_dt",
-    "imu",
-    "imu_dt",
-    "imu_mask",
-)
+# the model's per-step inputs and the training targets
+STEP_KEYS = STEP_INPUTS + IMU_INPUTS + ("gt_p_w", "gt_R_w", "gt_v_w")
 IMU_KEYS = ("imu", "imu_dt", "imu_mask")  # [T, S, ...]: padded to the batch's largest S
 
 
@@ -39,16 +26,9 @@ def imu_slots_used(imu_mask: Tensor) -> int:
     return max(int(imu_mask.sum(-1).max()), 1) if imu_mask.numel() else 1
 
 
-STATIC_KEYS = (
-    "anchors_w",
-    "tags_b",
-    "tag_valid",
-    "planar",
-    "height",
-    "side",
-    "num_anchors",
-    "rot_observed",
-)
+# the model's per-sequence inputs, ULS's side prior, the anchors before a batch pads them, and
+# whether the tags can fix the rotation
+STATIC_KEYS = STATIC_INPUTS + ("side", "num_anchors", "rot_observed")
 
 
 def prepare_sequence(
