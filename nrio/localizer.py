@@ -124,7 +124,7 @@ class Localizer:
         self.anchors_w = np.asarray(anchors_w, dtype=np.float64)
         self.tags_b = np.asarray(tags_b, dtype=np.float64)
         self.planar, self.height = bool(planar), height
-        shape = (len(self.tags_b), len(self.anchors_w))
+        self.shape = shape = (len(self.tags_b), len(self.anchors_w))  # of a step's ranges
         self.range_bias = None if range_bias is None else np.asarray(range_bias, np.float64)
         if self.range_bias is not None and self.range_bias.shape != shape:
             raise ValueError(
@@ -193,8 +193,7 @@ class Localizer:
         self._t_prev: float | None = None
         self._imu_t_prev: float | None = None
         self._tracker = NominalFrameTracker(self.anchors_w)
-        shape = (len(self.tags_b), len(self.anchors_w))
-        self._hold = RangeHold(*shape, self.resample_max_age_s)
+        self._hold = RangeHold(*self.shape, self.resample_max_age_s)
         self._next_step: float | None = None  # the next step time of ``add``
         self._last_t: float | None = None
         self._imu_t: list[float] = []
@@ -280,9 +279,8 @@ class Localizer:
         if mask is None:
             mask = np.isfinite(ranges) & (ranges > 0)
         mask = np.asarray(mask, dtype=bool)
-        shape = (len(self.tags_b), len(self.anchors_w))
-        if ranges.shape != shape or mask.shape != shape:
-            raise ValueError(f"ranges and mask must be [tags, anchors] = {shape}")
+        if ranges.shape != self.shape or mask.shape != self.shape:
+            raise ValueError(f"ranges and mask must be [tags, anchors] = {self.shape}")
         if self.range_bias is not None:
             ranges = ranges - self.range_bias
         ranges = np.where(mask, ranges, 0.0)

@@ -454,16 +454,10 @@ class RangingOdometry(nn.Module):
 
     @staticmethod
     def compact_anchors(batch: dict[str, Tensor], multiple: int = 4) -> dict[str, Tensor]:
-        """``batch`` with its anchor axis cut to the anchors each window measures.
-
-        Per window the anchors some range of the window measures come first (in their order),
-        the rest after; the axis keeps the most any window measures, rounded up to
-        ``multiple`` (so that a compiled step meets few shapes), never more than it had. A
-        window's steps, and so its estimates, do not change: an anchor no range measures
-        reaches no output (every layout masks it). A batch of tunnel windows measures at most
-        10 of its 36 anchors per window: the ``padded`` layout of a compiled step would
-        otherwise compute all 36.
-        """
+        """``batch`` with its anchor axis cut to the anchors each window measures (first, in
+        their order), to the most any window measures rounded up to ``multiple`` (a compiled
+        step meets few shapes). No estimate changes: an anchor no range measures reaches no
+        output. Tunnel windows measure at most 10 of their 36 anchors."""
         seen = batch["mask"].flatten(1, 2).any(1)  # [B,A]: measured in some step, by some tag
         A = seen.shape[1]
         most = int(seen.sum(1).max()) if seen.numel() else 0

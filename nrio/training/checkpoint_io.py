@@ -97,10 +97,6 @@ class AtomicCheckpointIO(TorchCheckpointIO):
     Use: ``Trainer(..., plugins=[AtomicCheckpointIO()])``.
     """
 
-    def __init__(self, keep_previous: bool = True):
-        super().__init__()
-        self.keep_previous = keep_previous
-
     def save_checkpoint(
         self, checkpoint: dict[str, Any], path, storage_options: Any | None = None
     ) -> None:
@@ -108,12 +104,10 @@ class AtomicCheckpointIO(TorchCheckpointIO):
             raise TypeError(f"{type(self).__name__} does not take storage_options")
         buf = io.BytesIO()
         torch.save(checkpoint, buf)  # serialisation errors happen before the disk is touched
-        atomic_write_bytes(path, buf.getvalue(), keep_previous=self.keep_previous)
+        atomic_write_bytes(path, buf.getvalue(), keep_previous=True)
 
     def load_checkpoint(self, path, map_location=None, weights_only: bool | None = None):
-        if map_location is None:
-            map_location = "cpu"
-        return load_checkpoint(path, map_location=map_location, weights_only=weights_only)
+        return load_checkpoint(path, map_location=map_location or "cpu", weights_only=weights_only)
 
     def remove_checkpoint(self, path) -> None:
         super().remove_checkpoint(path)

@@ -44,13 +44,9 @@ class CombinedLoss(nn.Module):
             w = w * valid.to(w.dtype)
         abs_err = ((out["p_n"] - gt_p_n) ** 2).sum(-1)
         l_abs = (abs_err * w).sum() / w.sum().clamp_min(1)
-        if "delta_w" in out:
-            d_hat, d_gt, wr = out["delta_w"], gt_p_w[:, 1:] - gt_p_w[:, :-1], w[:, 1:] * w[:, :-1]
-            d_hat = d_hat[:, 1:]
-        else:
-            d_hat = out["p_w"][:, 1:] - out["p_w"][:, :-1]
-            d_gt = gt_p_w[:, 1:] - gt_p_w[:, :-1]
-            wr = w[:, 1:] * w[:, :-1]
+        d_gt, wr = gt_p_w[:, 1:] - gt_p_w[:, :-1], w[:, 1:] * w[:, :-1]
+        p_hat = out["p_w"]  # the IMU network's deltas where it has one, else the estimates'
+        d_hat = out["delta_w"][:, 1:] if "delta_w" in out else p_hat[:, 1:] - p_hat[:, :-1]
         l_rel = (((d_hat - d_gt) ** 2).sum(-1) * wr).sum() / wr.sum().clamp_min(1)
         w_rot = w if rot_valid is None else w * rot_valid.to(w.dtype)[:, None]
         l_rot = (((out["R_n"] - gt_R_n) ** 2).sum((-1, -2)) / 2 * w_rot).sum()

@@ -124,28 +124,24 @@ class NRIOModule(L.LightningModule):
 
     def initial_pose(self, batch: dict[str, Tensor], train: bool) -> tuple[Tensor, Tensor, Tensor]:
         """Start pose (p [B,3], R [B,3,3]) of each window and whether it is the ULS one [B]."""
-        p_gt, R_gt = batch["gt_p_w"][:, 0], batch["gt_R_w"][:, 0]
-        uls_ok = batch["uls_valid"][:, 0]
+        p0, R0 = batch["gt_p_w"][:, 0], batch["gt_R_w"][:, 0]
+        from_uls = batch["uls_valid"][:, 0]  # as at test time: from ULS where it has a solution
+        if train:  # a noisy truth, or the ULS pose in a share of the windows
+            B = p0.shape[0]
+            planar = batch["planar"]
+            noise_p = torch.randn_like(p0) * self.init_pos_sigma
+            noise_p[:, 2] = torch.where(planar, torch.zeros_like(noise_p[:, 2]), noise_p[:, 2])
+            rotvec = torch.randn(B, 3, dtype=p0.dtype, device=p0.device)
+            tilt = torch.where(planar, 0.0, self.init_tilt_sigma)[:, None]
+            yaw = torch.full_like(tilt, self.init_yaw_sigma)
+            rotvec = rotvec * torch.cat([tilt, tilt, yaw], -1)
+            p0, R0 = p0 + noise_p, roma.rotvec_to_rotmat(rotvec) @ R0
+            from_uls = from_uls & (torch.rand(B, device=p0.device) < self.init_uls_prob)
         p_uls, R_uls = batch["uls_pos_w"][:, 0], batch["uls_R_w"][:, 0]
-        if not train:  # as at test time: start from ULS where it has a solution
-            return (
-                torch.where(uls_ok[:, None], p_uls, p_gt),
-                torch.where(uls_ok[:, None, None], R_uls, R_gt),
-                uls_ok,
-            )
-        B = p_gt.shape[0]
-        noise_p = torch.randn_like(p_gt) * self.init_pos_sigma
-        noise_p[:, 2] = torch.where(batch["planar"], torch.zeros_like(noise_p[:, 2]), noise_p[:, 2])
-        rotvec = torch.randn(B, 3, dtype=p_gt.dtype, device=p_gt.device)
-        tilt = torch.where(batch["planar"], 0.0, self.init_tilt_sigma)[:, None]
-        rotvec = rotvec * torch.cat([tilt, tilt, torch.full_like(tilt, self.init_yaw_sigma)], -1)
-        dR = roma.rotvec_to_rotmat(rotvec)
-        p0, R0 = p_gt + noise_p, dR @ R_gt
-        use_uls = uls_ok & (torch.rand(B, device=p_gt.device) < self.init_uls_prob)
         return (
-            torch.where(use_uls[:, None], p_uls, p0),
-            torch.where(use_uls[:, None, None], R_uls, R0),
-            use_uls,
+            torch.where(from_uls[:, None], p_uls, p0),
+            torch.where(from_uls[:, None, None], R_uls, R0),
+            from_uls,
         )
 
     def augmented(self, batch: dict[str, Tensor]) -> dict[str, Tensor]:

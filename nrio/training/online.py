@@ -30,18 +30,6 @@ def run_online(
     return run_online_many(model, [prep])[0]
 
 
-def start_state(model: RangingOdometry, x: dict[str, torch.Tensor], start_yaw_deg: float = 0.0):
-    """The state a run starts from at step ``x``: the step's ULS pose, levelled with its mean
-    specific force (IMU variants), optionally turned by ``start_yaw_deg`` (robustness studies:
-    bench/recovery.py)."""
-    R0 = x["uls_R_w"]
-    if start_yaw_deg:
-        yaw = torch.full(R0.shape[:1], math.radians(start_yaw_deg), dtype=R0.dtype)
-        R0 = yaw_rotmat(yaw) @ R0
-    imu = {k: x[k] for k in ("imu", "imu_mask") if k in x}
-    return model.initial_state(x["uls_pos_w"], R0, n_rot=x["n_rot"], **imu)
-
-
 def online_step(
     model: RangingOdometry,
     state: dict[str, torch.Tensor] | None,
@@ -55,10 +43,11 @@ def online_step(
 
     A run that has not started starts at this step where ``can_start`` [B] (its ULS pose is
     valid and the step has a previous one, so that its duration and IMU samples are those of an
-    interval), from that pose (`start_state`); then every started run takes one
-    `RangingOdometry.step`. Returns the new state, which runs have started [B], and the poses
-    (p [B,3], R [B,3,3]): the estimate of a started run, the step's ULS pose of another (not an
-    estimate).
+    interval), from that pose (levelled with the step's mean specific force, IMU variants;
+    turned by ``start_yaw_deg``: robustness studies, bench/recovery.py); then every started run
+    takes one `RangingOdometry.step`. Returns the new state, which runs have started [B], and
+    the poses (p [B,3], R [B,3,3]): the estimate of a started run, the step's ULS pose of
+    another (not an estimate).
     """
     if state is not None and bool(started.all()):  # every run is running (a Localizer's steps)
         state, _ = model.step(state, x)
@@ -66,7 +55,12 @@ def online_step(
     begin = ~started & can_start
     now = started | begin
     if bool(begin.any()) or state is None:
-        fresh = start_state(model, x, start_yaw_deg)
+        R0 = x["uls_R_w"]
+        if start_yaw_deg:
+            yaw = torch.full(R0.shape[:1], math.radians(start_yaw_deg), dtype=R0.dtype)
+            R0 = yaw_rotmat(yaw) @ R0
+        imu = {k: x[k] for k in ("imu", "imu_mask") if k in x}
+        fresh = model.initial_state(x["uls_pos_w"], R0, n_rot=x["n_rot"], **imu)
         state = fresh if state is None else _select(started, state, fresh)
     if not bool(now.any()):
         return state, now, (x["uls_pos_w"], x["uls_R_w"])
