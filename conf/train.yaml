@@ -42,10 +42,10 @@ windows:                 # the datamodule (datamodules.WindowDataModule)
 # the fitted table goes into the checkpoints (nrio-predict, Localizer). null: raw ranges (the
 # paper's).
 range_bias: null
-prior_uls:               # the least-squares prior of ULSG (nrio.lsq.uls.solve_poses)
+prior_uls:               # the least-squares prior of ULSG (nrio.lsq.uls.SolverOptions)
   residual: squared
   # also: max_residual, max_dop, min_anchors (frames flagged invalid give no ULS input),
-  # side, robust, robust_scale: the options of solve_poses
+  # side, robust, robust_scale, ...: the fields of SolverOptions
 module:                  # nrio.training.module.NRIOModule
   init_pos_sigma: 0.05   # m, noise on the ground-truth start of a training window
   init_yaw_sigma_deg: 3.0

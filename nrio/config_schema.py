@@ -109,6 +109,16 @@ CHECKS: dict[str, dict[str, tuple]] = {
     },
     "model.inertial": {"feat_dim": _POSITIVE, "channels": _POSITIVE, "hidden": _POSITIVE},
     "loss": {"lambda_rel": _NONNEG, "rot_weight": _NONNEG},
+    "prior_uls": {
+        "residual": _one_of("squared", "range"),
+        "robust": _one_of("huber", "cauchy"),
+        "robust_scale": _POSITIVE,
+        "max_dop": _POSITIVE,
+        "max_residual": _POSITIVE,
+        "min_anchors": _NONNEG,
+        "max_iters": _POSITIVE,
+        "side": ("-1 or +1", lambda v: v in (-1, 1)),
+    },
 }
 
 
@@ -132,6 +142,7 @@ def section_schemas() -> dict[str, tuple[type, bool]]:
     from nrio.models.fusion import RangingOdometry
     from nrio.models.inertial import InertialNet
     from nrio.models.measurement import GraphMeasurement
+    from nrio.lsq.uls import SolverOptions
     from nrio.models.uwb_gat import UWBGraphNet
     from nrio.training.augment import AUGMENTATIONS
     from nrio.training.losses import CombinedLoss
@@ -189,6 +200,9 @@ def section_schemas() -> dict[str, tuple[type, bool]]:
         bases=tuple(parts),
     )
     loss = schema_from_signature(CombinedLoss.__init__, "LossSchema", (), CHECKS["loss"])
+    prior_uls = schema_from_signature(
+        SolverOptions.__init__, "PriorULSSchema", (), CHECKS["prior_uls"]
+    )
     return {
         "windows": (windows, True),
         "module": (module, True),
@@ -196,6 +210,7 @@ def section_schemas() -> dict[str, tuple[type, bool]]:
         "ir": (IRSchema, True),  # before model, whose IR keys read it
         "model": (model, True),
         "loss": (loss, True),
+        "prior_uls": (prior_uls, True),
         "data": (DataSchema, True),
         "trainer": (TrainerSchema, False),
     }

@@ -81,6 +81,11 @@ def test_unknown_keys_are_rejected_by_hydra_struct_mode(override):
         ("data.train=fast", "data.train", "list"),
         ("+data.trian=[a]", "data.trian", "unknown key"),
         ("recipe=paper", None, None),
+        ("prior_uls.residual=cubic", "prior_uls.residual", "'range'"),
+        ("+prior_uls.max_residual=-1", "prior_uls.max_residual", "> 0"),
+        ("+prior_uls.max_residul=0.3", "prior_uls.max_residul", "unknown key"),
+        ("+prior_uls.side=0", "prior_uls.side", "-1 or +1"),
+        ("+prior_uls.robust=huber", None, None),
     ],
 )
 def test_bad_values_fail_with_the_key_named(override, key, word):
