@@ -139,10 +139,10 @@ def schema_from_signature(fn, name: str, skip: tuple[str, ...] = (), checks=None
 def section_schemas() -> dict[str, tuple[type, bool]]:
     """name -> (schema, unknown keys are errors), built from the constructors the keys feed."""
     from datamodules import WindowDataModule
+    from nrio.lsq.uls import SolverOptions
     from nrio.models.fusion import RangingOdometry
     from nrio.models.inertial import InertialNet
     from nrio.models.measurement import GraphMeasurement
-    from nrio.lsq.uls import SolverOptions
     from nrio.models.uwb_gat import UWBGraphNet
     from nrio.training.augment import AUGMENTATIONS
     from nrio.training.losses import CombinedLoss
