@@ -82,8 +82,9 @@ def load_model(path: str | Path) -> tuple[RangingOdometry, dict]:
             "(was it written by nrio-train?)"
         )
     model = instantiate(info["model"])
-    state = ckpt["state_dict"]  # the NRIOModule's: the model's weights under "model."
-    model.load_state_dict({k[6:]: v for k, v in state.items() if k.startswith("model.")})
+    prefix = "model."  # the NRIOModule's state dict: the model's weights under its attribute
+    state = {k[len(prefix) :]: v for k, v in ckpt["state_dict"].items() if k.startswith(prefix)}
+    model.load_state_dict(state)
     return model.eval(), info
 
 
